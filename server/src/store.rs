@@ -266,7 +266,7 @@ pub struct MetricRow {
 pub struct TraceInfo {
     /// Every channel, in order; a chunk's `channel` is its index here.
     pub columns: Vec<String>,
-    /// The channels without chunks, rebuilt on read (`rovlab_sim::trace::derive_channels`).
+    /// The channels without chunks, rebuilt on read (`rovlab_sim::experiment::trace::derive_channels`).
     pub derived: Vec<String>,
     pub row_count: usize,
     pub chunk_rows: usize,

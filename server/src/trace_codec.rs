@@ -60,7 +60,7 @@ pub struct EncodedChunk {
 
 /// A whole trace, encoded. `columns` names every channel (a chunk's `channel` is its index there);
 /// the channels named in `derived` have no chunks: they are rebuilt on read from the others
-/// (`rovlab_sim::trace::derive_channels`).
+/// (`rovlab_sim::experiment::trace::derive_channels`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct EncodedTrace {
     pub columns: Vec<String>,
@@ -326,11 +326,16 @@ mod paper_run {
 
     #[test]
     fn every_paper_run_trace_is_stored_compactly() {
-        for controller in rovlab_sim::presets::PAPER_CONTROLLERS {
-            let scenario = rovlab_sim::presets::preset("paper", Some(controller), None).unwrap();
+        for controller in rovlab_sim::experiment::presets::PAPER_CONTROLLERS {
+            let scenario =
+                rovlab_sim::experiment::presets::preset("paper", Some(controller), None).unwrap();
             let result = rovlab_sim::run(&scenario).unwrap();
             let derived = crate::worker::derivable_channels(&scenario, &result.trace);
-            assert_eq!(derived, rovlab_sim::trace::DERIVED_CHANNELS, "{controller}");
+            assert_eq!(
+                derived,
+                rovlab_sim::experiment::trace::DERIVED_CHANNELS,
+                "{controller}"
+            );
             let encoded = encode_trace(
                 &result.trace.columns,
                 &result.trace.data,
@@ -355,7 +360,7 @@ mod paper_run {
 
     #[test]
     fn a_paper_run_trace_fits_in_a_megabyte() {
-        let scenario = rovlab_sim::presets::preset("paper", Some("pid"), None).unwrap();
+        let scenario = rovlab_sim::experiment::presets::preset("paper", Some("pid"), None).unwrap();
         let result = rovlab_sim::run(&scenario).unwrap();
         let trace = &result.trace;
         assert_eq!(

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::watch;
 use tracing::{Instrument, info, info_span, warn};
 
-use rovlab_sim::trace::{DERIVED_CHANNELS, Trace, derive_channels};
+use rovlab_sim::experiment::trace::{DERIVED_CHANNELS, Trace, derive_channels};
 use rovlab_sim::{Outcome, RunResult, Scenario, parse_scenario};
 
 use crate::queue::{self, Claim, EncodedSeries, FinishedRun, Renewal};

@@ -3,7 +3,7 @@
 //! `cargo bench -p rovlab-sim --bench paper_scenario`
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use rovlab_sim::presets;
+use rovlab_sim::experiment::presets;
 
 fn paper_scenario(c: &mut Criterion) {
     let mut group = c.benchmark_group("paper_scenario_70s");

@@ -1,4 +1,4 @@
-//! Errors for bad input. How a run ended is never an error: see [`crate::simulation::Outcome`].
+//! Errors for bad input. How a run ended is never an error: see [`crate::experiment::simulation::Outcome`].
 
 use std::fmt;
 

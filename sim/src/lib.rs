@@ -17,32 +17,15 @@
     reason = "indexed loops mirror the equations; negated comparisons reject NaN"
 )]
 
-pub mod adaptive_mpc;
-pub mod body;
 pub mod control;
-pub mod dynamics;
 pub mod error;
-pub mod kalman;
-pub mod linear_model;
+pub mod estimation;
+pub mod experiment;
 pub mod math;
-pub mod metrics;
-pub mod mpc;
-pub mod open_loop;
-pub mod payload;
-pub mod pid;
-pub mod presets;
-pub mod qp;
-pub mod scenario;
-pub mod simulation;
-pub mod sliding_mode;
-pub mod system_id;
-pub mod table;
-pub mod thrusters;
-pub mod trace;
-pub mod trajectory;
-pub mod vehicle;
+pub mod plant;
+pub mod reference;
 
 pub use error::SpecError;
 
-pub use scenario::{Scenario, parse_scenario};
-pub use simulation::{Outcome, RunResult, run, run_with};
+pub use experiment::scenario::{Scenario, parse_scenario};
+pub use experiment::simulation::{Outcome, RunResult, run, run_with};

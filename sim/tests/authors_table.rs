@@ -3,7 +3,7 @@
 
 use std::sync::OnceLock;
 
-use rovlab_sim::presets;
+use rovlab_sim::experiment::presets;
 use rovlab_sim::{RunResult, run};
 
 /// Table 1's rows in `paper_units`, in the table's order.

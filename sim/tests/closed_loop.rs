@@ -1,8 +1,8 @@
 //! Closed-loop properties of the simulator on whole scenarios.
 
-use rovlab_sim::presets::{self, PICKUP_TIME_S};
-use rovlab_sim::scenario::{ControllerSpec, EventHandling, Scenario};
-use rovlab_sim::trajectory::{MinimumSnapSpec, TrajectorySpec, Waypoint};
+use rovlab_sim::experiment::presets::{self, PICKUP_TIME_S};
+use rovlab_sim::experiment::scenario::{ControllerSpec, EventHandling, Scenario};
+use rovlab_sim::reference::{MinimumSnapSpec, TrajectorySpec, Waypoint};
 use rovlab_sim::{Outcome, parse_scenario, run, run_with};
 
 fn paper(controller: &str) -> Scenario {
@@ -244,7 +244,7 @@ fn bad_scenarios_name_the_field_and_the_rule() {
 
 #[test]
 fn derived_channels_are_rebuilt_bit_for_bit_from_the_others() {
-    use rovlab_sim::trace::{DERIVED_CHANNELS, derive_channels};
+    use rovlab_sim::experiment::trace::{DERIVED_CHANNELS, derive_channels};
     for variant in ["text", "authors"] {
         for controller in ["pid", "mf_hosmc", "mpc", "open_loop"] {
             let s = presets::preset("paper", Some(controller), Some(variant)).unwrap();

@@ -5,7 +5,7 @@
 
 use proptest::prelude::*;
 use proptest::test_runner::{Config, TestRunner};
-use rovlab_sim::presets::{self, PAPER_CONTROLLERS};
+use rovlab_sim::experiment::presets::{self, PAPER_CONTROLLERS};
 use rovlab_sim::{Outcome, parse_scenario};
 use serde_json::{Value, json};
 

@@ -2,24 +2,24 @@
 //! and on the paper's nonlinear scenario.
 
 use nalgebra::{Vector4, Vector6};
-use rovlab_sim::adaptive_mpc::{AdaptiveMpcSettings, ChangeDetection};
-use rovlab_sim::body::RigidBody;
-use rovlab_sim::control::{ControlInput, Controller, ControllerContext};
-use rovlab_sim::kalman::DisturbanceModel;
-use rovlab_sim::linear_model::{LinearModel, StateVector};
-use rovlab_sim::math::wrap_angle;
-use rovlab_sim::mpc::{
+use rovlab_sim::control::adaptive_mpc::{AdaptiveMpcSettings, ChangeDetection};
+use rovlab_sim::control::linear_model::{LinearModel, StateVector};
+use rovlab_sim::control::mpc::{
     MpcConstraints, MpcController, MpcSettings, OffsetFreeSettings, PredictionModel,
     ReferencePreview, thrust_range,
 };
-use rovlab_sim::payload::PayloadParams;
-use rovlab_sim::scenario::{ControllerSpec, Scenario};
-use rovlab_sim::thrusters::{ThrusterParams, Thrusters};
-use rovlab_sim::trace::Series;
-use rovlab_sim::trajectory::{MinimumSnapSpec, TrajectorySpec, Waypoint};
-use rovlab_sim::trajectory::{Reference, ReferenceSample};
-use rovlab_sim::vehicle::{Environment, VehicleParams};
-use rovlab_sim::{Outcome, RunResult, presets};
+use rovlab_sim::control::{ControlInput, Controller, ControllerContext};
+use rovlab_sim::estimation::kalman::DisturbanceModel;
+use rovlab_sim::experiment::scenario::{ControllerSpec, Scenario};
+use rovlab_sim::experiment::trace::Series;
+use rovlab_sim::math::wrap_angle;
+use rovlab_sim::plant::body::RigidBody;
+use rovlab_sim::plant::payload::PayloadParams;
+use rovlab_sim::plant::thrusters::{ThrusterParams, Thrusters};
+use rovlab_sim::plant::vehicle::{Environment, VehicleParams};
+use rovlab_sim::reference::{MinimumSnapSpec, TrajectorySpec, Waypoint};
+use rovlab_sim::reference::{Reference, ReferenceSample};
+use rovlab_sim::{Outcome, RunResult, experiment::presets};
 
 const PLANT_STEP: f64 = 0.01;
 

@@ -25,8 +25,8 @@ use rovlab_plots::{
     Figure, FigureOptions, NamedSeries, PlotError, RunSeries, SeriesKind, TIME_COLUMN, ThrustLimits,
 };
 use rovlab_sim::Scenario;
-use rovlab_sim::scenario::PayloadAction;
-use rovlab_sim::thrusters::cubic;
+use rovlab_sim::experiment::scenario::PayloadAction;
+use rovlab_sim::plant::thrusters::cubic;
 
 use super::error::ApiError;
 use super::rest::Params;
@@ -537,7 +537,7 @@ mod tests {
 
     #[test]
     fn the_paper_scenario_marks_the_pickup_and_the_thrust_at_five_volts() {
-        let scenario = rovlab_sim::presets::preset("paper", Some("pid"), None)
+        let scenario = rovlab_sim::experiment::presets::preset("paper", Some("pid"), None)
             .expect("the paper preset")
             .to_value();
         let (pickup, limits) = scenario_marks(&scenario);

@@ -5,7 +5,7 @@ use std::pin::Pin;
 use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
-use rovlab_sim::table::Units;
+use rovlab_sim::experiment::table::Units;
 
 use super::error::to_status;
 use crate::pb;

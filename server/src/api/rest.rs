@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use tower_http::timeout::TimeoutLayer;
 use utoipa::OpenApi;
 
-use rovlab_sim::table::Units;
+use rovlab_sim::experiment::table::Units;
 
 use super::error::{ApiError, Problem};
 use crate::service::{

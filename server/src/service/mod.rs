@@ -15,10 +15,10 @@ use serde::Serialize;
 use tokio::sync::{Notify, broadcast, mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 
-use rovlab_sim::metrics::Metrics;
+use rovlab_sim::experiment::metrics::Metrics;
+use rovlab_sim::experiment::table::{ComparisonTable, Units, comparison_table};
+use rovlab_sim::experiment::trace::{Trace, derivation_sources, derive_channels};
 use rovlab_sim::parse_scenario;
-use rovlab_sim::table::{ComparisonTable, Units, comparison_table};
-use rovlab_sim::trace::{Trace, derivation_sources, derive_channels};
 
 pub use error::ServiceError;
 pub use events::{EventBus, RunEvent};

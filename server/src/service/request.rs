@@ -8,8 +8,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
-use rovlab_sim::scenario::{merge_patch, scenario_from_value};
-use rovlab_sim::{Scenario, presets};
+use rovlab_sim::experiment::scenario::{merge_patch, scenario_from_value};
+use rovlab_sim::{Scenario, experiment::presets};
 
 use super::ServiceError;
 

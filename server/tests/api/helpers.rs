@@ -213,7 +213,7 @@ pub fn slow_run() -> Value {
 
 /// The resolved paper PID scenario (what `rovlab-sim preset paper --controller pid` prints).
 pub fn paper_pid_scenario() -> Value {
-    rovlab_sim::presets::preset("paper", Some("pid"), None)
+    rovlab_sim::experiment::presets::preset("paper", Some("pid"), None)
         .unwrap()
         .to_value()
 }

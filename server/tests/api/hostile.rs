@@ -155,9 +155,10 @@ fn generated(count: usize) -> Vec<Value> {
     let bases: Vec<Value> = ["pid", "mf_hosmc_aw", "mpc", "ampc", "open_loop"]
         .iter()
         .map(|controller| {
-            let mut scenario = rovlab_sim::presets::preset("paper", Some(controller), None)
-                .unwrap()
-                .to_value();
+            let mut scenario =
+                rovlab_sim::experiment::presets::preset("paper", Some(controller), None)
+                    .unwrap()
+                    .to_value();
             // Valid mutants stay short to run.
             scenario["simulation"]["duration_s"] = json!(40.0);
             scenario

@@ -321,7 +321,7 @@ async fn the_trace_is_served_at_full_resolution_in_a_window_downsampled_and_as_c
     assert_eq!(t[7000], 70.0);
 
     // The stored samples are exactly the core's (lossless codec).
-    let scenario = rovlab_sim::presets::preset("paper", Some("pid"), None).unwrap();
+    let scenario = rovlab_sim::experiment::presets::preset("paper", Some("pid"), None).unwrap();
     let result = rovlab_sim::run(&scenario).unwrap();
     let x = result.trace.column("x").unwrap();
     let one = app
@@ -435,7 +435,8 @@ async fn every_served_channel_stored_or_derived_is_the_cores_to_the_bit() {
         app.wait_until_ended(&id).await;
         let stored = stored_bytes().await - before;
         assert!(stored <= 1_000_000, "{controller}: {stored} bytes stored");
-        let scenario = rovlab_sim::presets::preset("paper", Some(controller), None).unwrap();
+        let scenario =
+            rovlab_sim::experiment::presets::preset("paper", Some(controller), None).unwrap();
         let core = rovlab_sim::run(&scenario).unwrap().trace;
 
         let full = app.get_json(&format!("/v1/runs/{id}/trace")).await;
@@ -506,7 +507,11 @@ async fn every_served_channel_stored_or_derived_is_the_cores_to_the_bit() {
         .unwrap_or_else(|| panic!("no list of known channels in {problem}"))
         .split(", ")
         .collect();
-    assert_eq!(known, rovlab_sim::trace::trace_columns(), "{problem}");
+    assert_eq!(
+        known,
+        rovlab_sim::experiment::trace::trace_columns(),
+        "{problem}"
+    );
     app.stop().await;
 }
 

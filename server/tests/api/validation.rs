@@ -11,19 +11,19 @@ use crate::helpers::{
 /// The paper PID scenario with `patch` applied (RFC 7396).
 fn scenario_with(patch: Value) -> Value {
     let mut scenario = paper_pid_scenario();
-    rovlab_sim::scenario::merge_patch(&mut scenario, &patch);
+    rovlab_sim::experiment::scenario::merge_patch(&mut scenario, &patch);
     scenario
 }
 
 fn mpc_scenario() -> Value {
-    rovlab_sim::presets::preset("paper", Some("mpc"), None)
+    rovlab_sim::experiment::presets::preset("paper", Some("mpc"), None)
         .unwrap()
         .to_value()
 }
 
 fn with_mpc(patch: Value) -> Value {
     let mut scenario = mpc_scenario();
-    rovlab_sim::scenario::merge_patch(&mut scenario, &patch);
+    rovlab_sim::experiment::scenario::merge_patch(&mut scenario, &patch);
     scenario
 }
 

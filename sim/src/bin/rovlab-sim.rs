@@ -3,8 +3,8 @@
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
-use rovlab_sim::table::{Units, comparison_table};
-use rovlab_sim::{Outcome, parse_scenario, presets};
+use rovlab_sim::experiment::table::{Units, comparison_table};
+use rovlab_sim::{Outcome, experiment::presets, parse_scenario};
 
 #[derive(Parser)]
 #[command(

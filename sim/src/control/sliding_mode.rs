@@ -149,7 +149,7 @@ impl Controller for SlidingMode {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::trajectory::{Reference, ReferenceSample};
+    use crate::reference::{Reference, ReferenceSample};
     use nalgebra::Vector6;
 
     struct Hold;

@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{SpecError, check};
-use crate::thrusters::ThrusterParams;
+use crate::plant::thrusters::ThrusterParams;
 
 /// Physical parameters of the bare vehicle (label 1 in Section 2.2), body frame NED.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -2,16 +2,25 @@
 //!
 //! A controller maps the tracking state to the desired generalised force τ_η,d in the inertial
 //! frame over the 4 controlled DOF {x, y, z, ψ}. The simulator turns it into thruster voltages
-//! (see [`crate::thrusters`]) and integrates the plant.
+//! (see [`crate::plant::thrusters`]) and integrates the plant.
 //!
 //! Controllers may own *continuous* states (a PID integral, a derivative filter, a sign integral)
 //! that the simulator integrates with the plant by the same RK4 step: the controller only gives
 //! their derivative. Discrete states (a per-call accumulator, an MPC plan) live in the controller.
 
+pub mod adaptive_mpc;
+pub mod linear_model;
+pub mod mpc;
+pub mod open_loop;
+pub mod pid;
+pub mod qp;
+pub mod sliding_mode;
+pub mod system_id;
+
 use nalgebra::{Vector4, Vector6};
 
-use crate::body::RigidBody;
-use crate::trajectory::{Reference, ReferenceSample};
+use crate::plant::body::RigidBody;
+use crate::reference::{Reference, ReferenceSample};
 
 /// Everything a controller may use at one evaluation.
 pub struct ControlInput<'a> {
@@ -100,5 +109,5 @@ pub struct ControllerContext<'a> {
     /// Scenario duration (s).
     pub duration: f64,
     /// The thruster chain (for controllers that constrain thrust).
-    pub thrusters: &'a crate::thrusters::Thrusters,
+    pub thrusters: &'a crate::plant::thrusters::Thrusters,
 }

@@ -5,8 +5,8 @@
 
 use nalgebra::{Matrix3, Matrix6, SVector, Vector3, Vector6};
 
-use crate::body::RigidBody;
 use crate::math::skew;
+use crate::plant::body::RigidBody;
 
 /// `[η; ν]`, 12 entries.
 pub type State = SVector<f64, 12>;
@@ -276,8 +276,8 @@ pub fn rk4_step<const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::payload::PayloadParams;
-    use crate::vehicle::{Environment, VehicleParams};
+    use crate::plant::payload::PayloadParams;
+    use crate::plant::vehicle::{Environment, VehicleParams};
 
     fn kaxan() -> RigidBody {
         let env = Environment::default();

@@ -19,7 +19,7 @@
 use nalgebra::{SMatrix, SVector, Vector4};
 use serde::{Deserialize, Serialize};
 
-use crate::body::RigidBody;
+use crate::plant::body::RigidBody;
 
 /// Number of states of (17b).
 pub const STATES: usize = 8;
@@ -90,7 +90,7 @@ struct AuthorsMatrices {
 }
 
 /// The authors' models as data; the core does no I/O, so the file is compiled in.
-const AUTHORS_MODELS_JSON: &str = include_str!("../data/kaxan-authors-models.json");
+const AUTHORS_MODELS_JSON: &str = include_str!("../../data/kaxan-authors-models.json");
 
 impl LinearModel {
     /// Eq. (17) for a rigid body (bare vehicle or vehicle with payloads): rows/columns {x, y, z, ψ}
@@ -411,8 +411,8 @@ pub fn one_norm<const R: usize, const C: usize>(a: &SMatrix<f64, R, C>) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::payload::PayloadParams;
-    use crate::vehicle::{Environment, VehicleParams};
+    use crate::plant::payload::PayloadParams;
+    use crate::plant::vehicle::{Environment, VehicleParams};
     use nalgebra::{DMatrix, Matrix2, Matrix3};
 
     fn kaxan() -> RigidBody {

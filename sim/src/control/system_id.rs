@@ -33,10 +33,10 @@
 use nalgebra::{DMatrix, DVector, SMatrix, SVector, Vector3, Vector4};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{SpecError, check};
-use crate::linear_model::{
+use crate::control::linear_model::{
     AUGMENTED, INPUT_NAMES, INPUTS, LinearModel, STATE_NAMES, STATES, StateVector, one_norm,
 };
+use crate::error::{SpecError, check};
 
 /// Regressor z = [x; u; 1].
 pub const REGRESSORS: usize = AUGMENTED;
@@ -241,7 +241,7 @@ fn regressor(state: &StateVector, input: &Vector4<f64>) -> Regressor {
 
 /// Φ = [A_d − I, B_d, E_d] of the model discretised with step h.
 pub fn increment_map(model: &LinearModel, h: f64) -> IncrementMap {
-    let phi = crate::linear_model::expm(&(model.augmented() * h));
+    let phi = crate::control::linear_model::expm(&(model.augmented() * h));
     let mut map: IncrementMap = phi.fixed_view::<STATES, REGRESSORS>(0, 0).into_owned();
     for i in 0..STATES {
         map[(i, i)] -= 1.0;
@@ -680,9 +680,9 @@ impl RlsChangeDetector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::body::RigidBody;
-    use crate::payload::PayloadParams;
-    use crate::vehicle::{Environment, VehicleParams};
+    use crate::plant::body::RigidBody;
+    use crate::plant::payload::PayloadParams;
+    use crate::plant::vehicle::{Environment, VehicleParams};
 
     fn kaxan() -> RigidBody {
         let env = Environment::default();

@@ -18,7 +18,7 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 use nalgebra::{DMatrix, DVector, Matrix4, Vector4};
 
-use crate::linear_model::{DiscreteModel, INPUTS, STATES, StateVector};
+use crate::control::linear_model::{DiscreteModel, INPUTS, STATES, StateVector};
 
 /// Condensed prediction over p steps with c moves, eqs. (32)-(33) with C_d = I and w ≡ 1.
 #[derive(Debug, Clone)]
@@ -587,10 +587,10 @@ fn fill_constraint_values(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::body::RigidBody;
-    use crate::linear_model::LinearModel;
-    use crate::payload::PayloadParams;
-    use crate::vehicle::{Environment, VehicleParams};
+    use crate::control::linear_model::LinearModel;
+    use crate::plant::body::RigidBody;
+    use crate::plant::payload::PayloadParams;
+    use crate::plant::vehicle::{Environment, VehicleParams};
 
     fn model() -> DiscreteModel {
         let env = Environment::default();
@@ -814,14 +814,14 @@ mod tests {
 #[cfg(test)]
 mod timing {
     use super::*;
-    use crate::linear_model::LinearModel;
-    use crate::vehicle::{Environment, VehicleParams};
+    use crate::control::linear_model::LinearModel;
+    use crate::plant::vehicle::{Environment, VehicleParams};
 
     #[test]
     #[ignore]
     fn time_the_constrained_solve() {
         let env = Environment::default();
-        let body = crate::body::RigidBody::vehicle(&VehicleParams::kaxan(&env), &env);
+        let body = crate::plant::body::RigidBody::vehicle(&VehicleParams::kaxan(&env), &env);
         let m = LinearModel::from_body(&body).discretise(0.1);
         let (low, high) = (
             Vector4::new(-60.0, -60.0, -95.0, -95.0),

@@ -200,10 +200,10 @@ pub fn derive_channels(
     scenario: &crate::Scenario,
     trace: &mut Trace,
 ) -> Result<(), MissingChannel> {
-    use crate::dynamics::Attitude;
-    use crate::scenario::ControllerSpec;
-    use crate::simulation::body_force_4dof;
-    use crate::thrusters::Thrusters;
+    use crate::experiment::scenario::ControllerSpec;
+    use crate::experiment::simulation::body_force_4dof;
+    use crate::plant::dynamics::Attitude;
+    use crate::plant::thrusters::Thrusters;
     use nalgebra::{Vector4, Vector6};
 
     let missing: Vec<&str> = DERIVED_CHANNELS

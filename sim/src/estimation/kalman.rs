@@ -16,7 +16,7 @@
 use nalgebra::{DMatrix, DVector, SMatrix, SVector, Vector4};
 use serde::{Deserialize, Serialize};
 
-use crate::linear_model::{DiscreteModel, INPUTS, STATES, StateVector};
+use crate::control::linear_model::{DiscreteModel, INPUTS, STATES, StateVector};
 
 const AUGMENTED_STATES: usize = STATES + INPUTS;
 type AugmentedVector = SVector<f64, AUGMENTED_STATES>;
@@ -472,12 +472,12 @@ impl MatlabEstimator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::linear_model::LinearModel;
-    use crate::vehicle::{Environment, VehicleParams};
+    use crate::control::linear_model::LinearModel;
+    use crate::plant::vehicle::{Environment, VehicleParams};
 
     fn model() -> DiscreteModel {
         let env = Environment::default();
-        let body = crate::body::RigidBody::vehicle(&VehicleParams::kaxan(&env), &env);
+        let body = crate::plant::body::RigidBody::vehicle(&VehicleParams::kaxan(&env), &env);
         LinearModel::from_body(&body).discretise(0.1)
     }
 
@@ -502,7 +502,7 @@ mod tests {
         assert!((estimate - force).abs().max() < 1e-3, "{estimate}");
     }
 
-    fn authors_discrete(which: crate::linear_model::AuthorsModel) -> DiscreteModel {
+    fn authors_discrete(which: crate::control::linear_model::AuthorsModel) -> DiscreteModel {
         LinearModel::authors(which).discretise(0.1)
     }
 
@@ -531,7 +531,7 @@ mod tests {
 
     #[test]
     fn matlabs_rule_puts_integrators_on_the_rates_of_ss_rov_and_on_every_output_of_ss_rov_sphere() {
-        use crate::linear_model::AuthorsModel;
+        use crate::control::linear_model::AuthorsModel;
         // ss_rov's positions integrate exactly: an output integrator on one is indistinguishable
         // from the position itself, so MATLAB skips them and takes the rates.
         let rov = authors_discrete(AuthorsModel::Rov);
@@ -550,7 +550,7 @@ mod tests {
 
     #[test]
     fn the_steady_state_covariance_solves_the_riccati_equation() {
-        use crate::linear_model::AuthorsModel;
+        use crate::control::linear_model::AuthorsModel;
         for (which, channels) in [
             (AuthorsModel::Rov, vec![4, 5, 6, 7]),
             (AuthorsModel::RovSphere, (0..8).collect()),
@@ -575,7 +575,7 @@ mod tests {
 
     #[test]
     fn with_an_unobservable_integrator_the_gain_is_the_limit_of_the_riccati_iteration() {
-        use crate::linear_model::AuthorsModel;
+        use crate::control::linear_model::AuthorsModel;
         // Integrators on ss_rov's exactly integrating positions: (x + δ, d − δ) is unobservable at
         // z = 1, P grows without bound along it, the gain converges.
         let model = authors_discrete(AuthorsModel::Rov);
@@ -601,7 +601,7 @@ mod tests {
 
     #[test]
     fn the_matlab_estimator_removes_an_output_offset_and_starts_from_the_nominal_state() {
-        use crate::linear_model::AuthorsModel;
+        use crate::control::linear_model::AuthorsModel;
         let model = authors_discrete(AuthorsModel::Rov);
         let mut filter = MatlabEstimator::new(&model, &MatlabEstimatorSettings::default());
         // A plant at rest off the origin with a constant velocity-sensor offset: the nominal start

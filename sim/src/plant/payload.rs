@@ -1,14 +1,14 @@
 //! Objects the vehicle picks up: parameters and the per-object matrices of eqs. (15)-(16).
 //!
 //! The object is held rigidly, so ROV and object form one rigid body (Section 2.2); the
-//! combination itself, eqs. (12)-(14), is in [`crate::body`].
+//! combination itself, eqs. (12)-(14), is in [`crate::plant::body`].
 
 use nalgebra::{Matrix3, Matrix6, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{SpecError, check};
 use crate::math::skew;
-use crate::vehicle::Environment;
+use crate::plant::vehicle::Environment;
 
 /// A named object that payload events pick up and release.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

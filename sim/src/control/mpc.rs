@@ -1,5 +1,5 @@
 //! Linear MPC, Section 3.3.1: cost (27)-(29) over the condensed prediction (31)-(33) of the
-//! linearised model (17) discretised by ZOH (30), solved as a QP (see [`crate::qp`]).
+//! linearised model (17) discretised by ZOH (30), solved as a QP (see [`crate::control::qp`]).
 //!
 //! The controller keeps its own sample clock: it recomputes the move u(k) = u(k−1) + Δu(k) when the
 //! plant time reaches the next MPC sample (counted in plant steps, never by comparing floats) and
@@ -16,21 +16,21 @@ use std::time::Instant;
 use nalgebra::{DVector, Matrix4, Vector4, Vector6};
 use serde::{Deserialize, Serialize};
 
-use crate::body::RigidBody;
+use crate::control::linear_model::{
+    AuthorsModel, DiscreteModel, INPUTS, LinearModel, ModelMatrices, STATES, StateVector,
+};
+use crate::control::qp::{MpcQp, QpOutcome, QpSpec};
 use crate::control::{
     ControlInput, Controller, ControllerContext, ControllerReport, PayloadChange,
 };
-use crate::dynamics;
 use crate::error::{SpecError, check};
-use crate::kalman::{
+use crate::estimation::kalman::{
     DisturbanceEstimator, DisturbanceModel, EstimatorNoise, MatlabEstimator,
     MatlabEstimatorSettings,
 };
-use crate::linear_model::{
-    AuthorsModel, DiscreteModel, INPUTS, LinearModel, ModelMatrices, STATES, StateVector,
-};
-use crate::qp::{MpcQp, QpOutcome, QpSpec};
-use crate::thrusters::{THRUSTERS, Thrusters};
+use crate::plant::body::RigidBody;
+use crate::plant::dynamics;
+use crate::plant::thrusters::{THRUSTERS, Thrusters};
 
 /// Longest prediction horizon accepted: the dense QP data grow as p².
 pub const MAX_PREDICTION_HORIZON: usize = 200;
@@ -93,7 +93,7 @@ pub enum ReferencePreview {
 pub enum StateEstimator {
     /// The measured state (all 8 states are measured), or the `offset_free` filter when set.
     Measured,
-    /// MATLAB's default MPC estimator ([`crate::kalman::MatlabEstimator`]).
+    /// MATLAB's default MPC estimator ([`crate::estimation::kalman::MatlabEstimator`]).
     MatlabDefault(MatlabEstimatorSettings),
 }
 
@@ -141,7 +141,7 @@ pub struct MpcConstraints {
 pub struct OffsetFreeSettings {
     /// Where the disturbances act. Default `input_force`: observable with C = I and removes the
     /// offset of a constant force (the payload's net weight); `output_position` is MATLAB's default
-    /// output integrators on [x y z ψ] (see [`crate::kalman`] for why it leaves an offset here).
+    /// output integrators on [x y z ψ] (see [`crate::estimation::kalman`] for why it leaves an offset here).
     pub disturbance_model: DisturbanceModel,
     /// Measurement noise std per output [x y z ψ ẋ ẏ ż ψ̇] (m, rad, m/s, rad/s). Default 0.01: a
     /// well-instrumented vehicle; the simulation itself is noise-free. MATLAB assumes 1.
@@ -902,7 +902,7 @@ mod tests {
 
     #[test]
     fn the_thrust_box_is_what_the_thrusters_deliver_at_the_voltage_limit() {
-        let thrusters = Thrusters::new(&crate::thrusters::ThrusterParams::kaxan());
+        let thrusters = Thrusters::new(&crate::plant::thrusters::ThrusterParams::kaxan());
         let (low, high) = thrust_range(&thrusters, 1.0);
         assert!(
             (high[0] - 99.92).abs() < 0.05 && (low[0] + 64.57).abs() < 0.05,

@@ -2,7 +2,7 @@
 
 use std::fmt::Write as _;
 
-use crate::metrics::Metrics;
+use crate::experiment::metrics::Metrics;
 
 /// Which units the table is in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

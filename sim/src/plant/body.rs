@@ -4,8 +4,8 @@
 use nalgebra::{Matrix3, Matrix4, Matrix6, Vector3, Vector6};
 
 use crate::math::skew;
-use crate::payload::{InertiaTransfer, PayloadContribution, transfer_inertia};
-use crate::vehicle::{Environment, VehicleParams};
+use crate::plant::payload::{InertiaTransfer, PayloadContribution, transfer_inertia};
+use crate::plant::vehicle::{Environment, VehicleParams};
 
 /// Mass, hydrostatic and damping data of one rigid body, about the body-frame origin.
 #[derive(Debug, Clone, PartialEq)]
@@ -157,7 +157,7 @@ pub fn rigid_body_mass_matrix(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::payload::PayloadParams;
+    use crate::plant::payload::PayloadParams;
 
     fn kaxan() -> RigidBody {
         let env = Environment::default();

@@ -5,23 +5,23 @@ use std::time::Instant;
 
 use nalgebra::{SVector, Vector3, Vector4, Vector6};
 
-use crate::adaptive_mpc::AdaptiveMpcController;
-use crate::body::RigidBody;
+use crate::control::adaptive_mpc::AdaptiveMpcController;
+use crate::control::mpc::MpcController;
+use crate::control::pid::Pid;
+use crate::control::sliding_mode::SlidingMode;
 use crate::control::{ControlInput, Controller, ControllerContext, PayloadChange};
-use crate::dynamics::{self, Attitude, State};
 use crate::error::SpecError;
-use crate::math::wrap_angle;
-use crate::metrics::{Metrics, MetricsAccumulator};
-use crate::mpc::MpcController;
-use crate::pid::Pid;
-use crate::scenario::{
+use crate::experiment::metrics::{Metrics, MetricsAccumulator};
+use crate::experiment::scenario::{
     ControllerSpec, Evaluation, EventHandling, ForceTransform, PayloadAction, Scenario,
     ThrustSignal,
 };
-use crate::sliding_mode::SlidingMode;
-use crate::thrusters::{ThrustCommand, Thrusters};
-use crate::trace::{Series, Trace, trace_columns};
-use crate::trajectory::{Reference, ReferenceSample};
+use crate::experiment::trace::{Series, Trace, trace_columns};
+use crate::math::wrap_angle;
+use crate::plant::body::RigidBody;
+use crate::plant::dynamics::{self, Attitude, State};
+use crate::plant::thrusters::{ThrustCommand, Thrusters};
+use crate::reference::{Reference, ReferenceSample};
 
 /// Most continuous controller states the integrator carries.
 pub const MAX_CONTROLLER_STATES: usize = 8;

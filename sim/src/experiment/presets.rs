@@ -2,19 +2,19 @@
 //! published implementation ran them (`authors`). Every difference is an ordinary option of the
 //! scenario; a variant is only a choice of values (see `docs/MODEL.md`).
 
-use crate::adaptive_mpc::AdaptiveMpcSettings;
+use crate::control::adaptive_mpc::AdaptiveMpcSettings;
+use crate::control::mpc::MpcSettings;
+use crate::control::pid::PidSettings;
+use crate::control::sliding_mode::SlidingModeSettings;
 use crate::error::SpecError;
-use crate::mpc::MpcSettings;
-use crate::payload::{InertiaTransfer, PayloadParams, PayloadShape};
-use crate::pid::PidSettings;
-use crate::scenario::{
+use crate::experiment::scenario::{
     ControlOptions, ControllerSpec, Evaluation, EventHandling, MetricsSettings, OpenLoopSettings,
     PayloadAction, PayloadEvent, Scenario, SimulationSettings, StabilityCriteria, ThrustSignal,
 };
-use crate::sliding_mode::SlidingModeSettings;
-use crate::thrusters::cubic;
-use crate::trajectory::TrajectorySpec;
-use crate::vehicle::{Environment, VehicleParams};
+use crate::plant::payload::{InertiaTransfer, PayloadParams, PayloadShape};
+use crate::plant::thrusters::cubic;
+use crate::plant::vehicle::{Environment, VehicleParams};
+use crate::reference::TrajectorySpec;
 
 /// Controllers of Table 1, in its column order.
 pub const PAPER_CONTROLLERS: [&str; 5] = ["pid", "mf_hosmc", "mf_hosmc_aw", "mpc", "ampc"];

@@ -1,5 +1,5 @@
-//! Adaptive MPC, Sections 3.3.2-3.3.3 and Figure 4: the MPC of [`crate::mpc`] predicting with a
-//! model identified on line by prediction-error minimisation ([`crate::system_id`]).
+//! Adaptive MPC, Sections 3.3.2-3.3.3 and Figure 4: the MPC of [`crate::control::mpc`] predicting with a
+//! model identified on line by prediction-error minimisation ([`crate::control::system_id`]).
 //!
 //! Every plant step (0.01 s) one record of Z^N (34) is stored: the 8-state, the inertial force
 //! actually applied over the step and the constant input 1. Every `identification_period_s` the
@@ -18,16 +18,16 @@ use std::time::Instant;
 use nalgebra::{DVector, Vector4};
 use serde::{Deserialize, Serialize};
 
+use crate::control::linear_model::{INPUTS, LinearModel, StateVector};
+use crate::control::mpc::{MpcCore, MpcSettings, measured_state, payload_model, steps_per_sample};
+use crate::control::system_id::{
+    self, ConstantInputEntries, IdentificationData, ParameterCoupling, ParameterStructure,
+    PemSettings, RlsChangeDetector, RlsSettings,
+};
 use crate::control::{
     ControlInput, Controller, ControllerContext, ControllerReport, PayloadChange,
 };
 use crate::error::{SpecError, check};
-use crate::linear_model::{INPUTS, LinearModel, StateVector};
-use crate::mpc::{MpcCore, MpcSettings, measured_state, payload_model, steps_per_sample};
-use crate::system_id::{
-    self, ConstantInputEntries, IdentificationData, ParameterCoupling, ParameterStructure,
-    PemSettings, RlsChangeDetector, RlsSettings,
-};
 
 /// Settings of the adaptive MPC. Defaults follow the paper's text unless stated.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -409,7 +409,7 @@ impl Controller for AdaptiveMpcController {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mpc::PredictionModel;
+    use crate::control::mpc::PredictionModel;
 
     #[test]
     fn the_defaults_are_the_papers_and_valid() {

@@ -4,14 +4,14 @@
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::adaptive_mpc::AdaptiveMpcSettings;
+use crate::control::adaptive_mpc::AdaptiveMpcSettings;
+use crate::control::mpc::MpcSettings;
+use crate::control::pid::PidSettings;
+use crate::control::sliding_mode::SlidingModeSettings;
 use crate::error::{SpecError, check};
-use crate::mpc::MpcSettings;
-use crate::payload::PayloadParams;
-use crate::pid::PidSettings;
-use crate::sliding_mode::SlidingModeSettings;
-use crate::trajectory::TrajectorySpec;
-use crate::vehicle::{Environment, VehicleParams};
+use crate::plant::payload::PayloadParams;
+use crate::plant::vehicle::{Environment, VehicleParams};
+use crate::reference::TrajectorySpec;
 
 /// Longest simulated duration accepted (s): an hour at 100 Hz is 360 000 steps.
 pub const MAX_DURATION_S: f64 = 3600.0;

@@ -1,0 +1,9 @@
+//! The experiment layer: a scenario as data, its presets, the closed-loop simulation, the trace it
+//! records, and the metrics and tables of Table 1.
+
+pub mod metrics;
+pub mod presets;
+pub mod scenario;
+pub mod simulation;
+pub mod table;
+pub mod trace;

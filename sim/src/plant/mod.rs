@@ -1,0 +1,8 @@
+//! The plant (Figure 3's "ROV" block): the vehicle's parameters, the rigid body it forms with a
+//! carried object, its 6-DOF dynamics and its thrusters.
+
+pub mod body;
+pub mod dynamics;
+pub mod payload;
+pub mod thrusters;
+pub mod vehicle;
