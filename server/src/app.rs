@@ -15,9 +15,10 @@ use tracing::{Level, info, warn};
 use crate::api::{self, auth, auth::Guard, auth::Tokens};
 use crate::config::Config;
 use crate::queue;
+use crate::run_control::StopReason;
 use crate::service::Service;
 use crate::store::Store;
-use crate::worker::{self, Phase, StopReason};
+use crate::worker::{self, Phase, WorkerContext};
 
 /// How long runs stopped at the end of the grace period get to hand themselves back.
 const HANDBACK_DEADLINE: Duration = Duration::from_secs(5);
@@ -108,17 +109,15 @@ pub async fn run(
         );
     }
     let service = Service::new(store.clone(), config.clone());
-    service.counters().requeued.fetch_add(
-        reaped.requeued.len() as u64,
-        std::sync::atomic::Ordering::Relaxed,
-    );
+    service.telemetry().runs_requeued(reaped.requeued.len());
 
     // Dropping `tasks` (if this future is dropped) aborts the workers and the reaper.
     let mut tasks = JoinSet::new();
     let (phase, phase_rx) = watch::channel(Phase::Running);
     let workers = config.worker_count();
+    let context = worker_context(&service);
     for index in 0..workers {
-        tasks.spawn(worker::run_worker(service.clone(), index, phase_rx.clone()));
+        tasks.spawn(worker::run_worker(context.clone(), index, phase_rx.clone()));
     }
     tasks.spawn(reap_periodically(service.clone(), phase_rx.clone()));
     tasks.spawn(checkpoint_periodically(store.clone(), phase_rx.clone()));
@@ -223,6 +222,19 @@ pub async fn run(
     Ok(())
 }
 
+/// The parts of the service the workers share with it.
+fn worker_context(service: &Service) -> WorkerContext {
+    WorkerContext {
+        store: service.store().clone(),
+        events: service.events().clone(),
+        running: service.running().clone(),
+        telemetry: service.telemetry().clone(),
+        work: service.work_signal().clone(),
+        lease: service.config().lease(),
+        run_timeout: service.config().run_timeout(),
+    }
+}
+
 /// Returns expired leases to the queue every `reap_interval` until shutdown.
 async fn reap_periodically(service: Service, mut phase: watch::Receiver<Phase>) {
     let mut tick = tokio::time::interval(service.config().reap_interval());
@@ -235,10 +247,7 @@ async fn reap_periodically(service: Service, mut phase: watch::Receiver<Phase>) 
         match queue::reap_expired(service.store(), service.config().max_attempts).await {
             Ok(reaped) if !reaped.is_empty() => {
                 info!(requeued = ?reaped.requeued, failed = ?reaped.failed, "expired leases returned to the queue");
-                service.counters().requeued.fetch_add(
-                    reaped.requeued.len() as u64,
-                    std::sync::atomic::Ordering::Relaxed,
-                );
+                service.telemetry().runs_requeued(reaped.requeued.len());
             }
             Ok(_) => {}
             Err(error) => warn!(%error, "re-queueing expired leases failed"),

@@ -9,9 +9,12 @@ pub mod api;
 pub mod app;
 pub mod clock;
 pub mod config;
+pub mod domain;
 pub mod queue;
+pub mod run_control;
 pub mod service;
 pub mod store;
+pub mod telemetry;
 pub mod trace_codec;
 pub mod worker;
 

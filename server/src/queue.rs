@@ -13,7 +13,8 @@ use std::time::Duration;
 use sqlx::Row;
 
 use crate::clock::{new_id, now_ms};
-use crate::store::{DbResult, MetricRow, RunOutcome, RunStatus, Store, insert_trace};
+use crate::domain::{RunOutcome, RunStatus};
+use crate::store::{DbResult, MetricRow, Store, insert_trace};
 use crate::trace_codec::{self, EncodedTrace};
 
 /// A run held by a worker.

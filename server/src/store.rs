@@ -7,7 +7,6 @@
 //! instead of failing with SQLITE_BUSY half-way. Reads use a separate pool.
 
 use std::path::Path;
-use std::str::FromStr;
 use std::time::Duration;
 
 use sqlx::sqlite::{
@@ -17,6 +16,7 @@ use sqlx::sqlite::{
 use sqlx::{QueryBuilder, Row, Sqlite};
 
 use crate::clock::now_ms;
+pub use crate::domain::{RunOutcome, RunStatus};
 use crate::trace_codec::EncodedTrace;
 
 pub type DbResult<T> = Result<T, sqlx::Error>;
@@ -28,86 +28,6 @@ pub struct Store {
     writer: SqlitePool,
     reader: SqlitePool,
     checkpointer: SqlitePool,
-}
-
-/// Where a run is in its life.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, utoipa::ToSchema,
-)]
-#[serde(rename_all = "lowercase")]
-pub enum RunStatus {
-    Queued,
-    Running,
-    Done,
-    Failed,
-    Cancelled,
-}
-
-impl RunStatus {
-    pub const ALL: [RunStatus; 5] = [
-        RunStatus::Queued,
-        RunStatus::Running,
-        RunStatus::Done,
-        RunStatus::Failed,
-        RunStatus::Cancelled,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            RunStatus::Queued => "queued",
-            RunStatus::Running => "running",
-            RunStatus::Done => "done",
-            RunStatus::Failed => "failed",
-            RunStatus::Cancelled => "cancelled",
-        }
-    }
-
-    pub fn is_terminal(self) -> bool {
-        matches!(
-            self,
-            RunStatus::Done | RunStatus::Failed | RunStatus::Cancelled
-        )
-    }
-}
-
-impl FromStr for RunStatus {
-    type Err = ();
-    fn from_str(text: &str) -> Result<Self, ()> {
-        RunStatus::ALL
-            .into_iter()
-            .find(|status| status.as_str() == text)
-            .ok_or(())
-    }
-}
-
-/// How a done run ended.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema,
-)]
-#[serde(rename_all = "lowercase")]
-pub enum RunOutcome {
-    Completed,
-    Unstable,
-}
-
-impl RunOutcome {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            RunOutcome::Completed => "completed",
-            RunOutcome::Unstable => "unstable",
-        }
-    }
-}
-
-impl FromStr for RunOutcome {
-    type Err = ();
-    fn from_str(text: &str) -> Result<Self, ()> {
-        match text {
-            "completed" => Ok(RunOutcome::Completed),
-            "unstable" => Ok(RunOutcome::Unstable),
-            _ => Err(()),
-        }
-    }
 }
 
 /// A stored run.

@@ -4,123 +4,41 @@
 //! work never runs on the async runtime), and meanwhile renews the lease. The simulation's stop
 //! closure (called by the core every ~100 plant steps) publishes progress and checks the run's
 //! [`RunControl`]: cancellation, the per-run wall-time limit, a lost lease, or shutdown.
+//!
+//! A worker sees the rest of the server only through a [`WorkerContext`]: the store, the event
+//! bus, the registry of running runs, the telemetry and the submission signal.
 
-use std::collections::HashMap;
-use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tokio::sync::watch;
+use tokio::sync::{Notify, watch};
+use tokio::task::JoinError;
 use tracing::{Instrument, info, info_span, warn};
 
 use rovlab_sim::experiment::trace::{DERIVED_CHANNELS, Trace, derive_channels};
 use rovlab_sim::{Outcome, RunResult, Scenario, parse_scenario};
 
+use crate::domain::{RunOutcome, RunStatus};
 use crate::queue::{self, Claim, EncodedSeries, FinishedRun, Renewal};
-use crate::service::{RunEvent, Service};
-use crate::store::{MetricRow, RunOutcome, RunStatus};
+use crate::run_control::{Registry, RunControl, StopReason};
+use crate::service::events::{EventBus, RunEvent};
+use crate::store::{MetricRow, Store};
+use crate::telemetry::Telemetry;
 use crate::trace_codec::{DEFAULT_CHUNK_ROWS, encode_chunk, encode_trace};
 
-/// Why a simulation was asked to stop early. The first reason set wins.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u8)]
-pub enum StopReason {
-    Cancelled = 1,
-    TimedOut = 2,
-    /// The server is shutting down past its grace period: the run goes back to the queue.
-    Shutdown = 3,
-    /// Another worker holds the run now: our result must not be stored.
-    LeaseLost = 4,
-}
-
-/// Shared between a worker task, its simulation thread and the service (for cancellation).
-pub struct RunControl {
-    stop: AtomicU8,
-    /// Bits of the latest progress (0 to 1) as `f64`.
-    progress: AtomicU64,
-}
-
-impl RunControl {
-    fn new() -> Self {
-        RunControl {
-            stop: AtomicU8::new(0),
-            progress: AtomicU64::new(0f64.to_bits()),
-        }
-    }
-
-    pub fn request_stop(&self, reason: StopReason) {
-        let _ = self
-            .stop
-            .compare_exchange(0, reason as u8, Ordering::SeqCst, Ordering::SeqCst);
-    }
-
-    pub fn stop_reason(&self) -> Option<StopReason> {
-        match self.stop.load(Ordering::SeqCst) {
-            1 => Some(StopReason::Cancelled),
-            2 => Some(StopReason::TimedOut),
-            3 => Some(StopReason::Shutdown),
-            4 => Some(StopReason::LeaseLost),
-            _ => None,
-        }
-    }
-
-    pub fn progress(&self) -> f64 {
-        f64::from_bits(self.progress.load(Ordering::Relaxed))
-    }
-
-    fn set_progress(&self, progress: f64) {
-        self.progress.store(progress.to_bits(), Ordering::Relaxed);
-    }
-}
-
-/// The runs this process is simulating, by id.
-#[derive(Default)]
-pub struct Registry {
-    runs: Mutex<HashMap<String, Arc<RunControl>>>,
-}
-
-impl Registry {
-    fn insert(&self, id: &str) -> Arc<RunControl> {
-        let control = Arc::new(RunControl::new());
-        self.runs
-            .lock()
-            .expect("registry lock")
-            .insert(id.to_string(), control.clone());
-        control
-    }
-
-    fn remove(&self, id: &str) {
-        self.runs.lock().expect("registry lock").remove(id);
-    }
-
-    pub fn progress(&self, id: &str) -> Option<f64> {
-        self.runs
-            .lock()
-            .expect("registry lock")
-            .get(id)
-            .map(|control| control.progress())
-    }
-
-    /// Asks a local run to stop as cancelled; a no-op for runs not simulating here.
-    pub fn cancel(&self, id: &str) {
-        if let Some(control) = self.runs.lock().expect("registry lock").get(id) {
-            control.request_stop(StopReason::Cancelled);
-        }
-    }
-
-    pub fn stop_all(&self, reason: StopReason) {
-        for control in self.runs.lock().expect("registry lock").values() {
-            control.request_stop(reason);
-        }
-    }
-
-    pub fn len(&self) -> usize {
-        self.runs.lock().expect("registry lock").len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
+/// What a worker needs of the rest of the server, and no more.
+#[derive(Clone)]
+pub struct WorkerContext {
+    pub store: Store,
+    pub events: EventBus,
+    /// The runs simulating in this process, for cancellation and live progress.
+    pub running: Arc<Registry>,
+    pub telemetry: Arc<Telemetry>,
+    /// Notified when a submission may have made work available.
+    pub work: Arc<Notify>,
+    pub lease: Duration,
+    /// Wall-time limit of one run.
+    pub run_timeout: Duration,
 }
 
 /// The pool's phase, set by the application on shutdown.
@@ -138,26 +56,21 @@ const IDLE_POLL: Duration = Duration::from_millis(500);
 const PROGRESS_INTERVAL: Duration = Duration::from_millis(100);
 
 /// One worker: claims and runs until the phase leaves `Running`.
-pub async fn run_worker(service: Service, index: usize, mut phase: watch::Receiver<Phase>) {
-    let lease = service.config().lease();
+pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::Receiver<Phase>) {
     loop {
         if *phase.borrow() != Phase::Running {
             break;
         }
-        match queue::claim(service.store(), lease).await {
+        match queue::claim(&context.store, context.lease).await {
             Ok(Some(claim)) => {
                 let span = info_span!("run", run_id = %claim.run_id, attempt = claim.attempt, worker = index);
                 let started = Instant::now();
-                execute(&service, claim).instrument(span).await;
-                let counters = service.counters();
-                counters.run_duration.observe(started.elapsed());
-                counters
-                    .busy_micros
-                    .fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
+                execute(&context, claim).instrument(span).await;
+                context.telemetry.run_executed(started.elapsed());
             }
             Ok(None) => {
                 tokio::select! {
-                    _ = service.work_available() => {}
+                    _ = context.work.notified() => {}
                     _ = tokio::time::sleep(IDLE_POLL) => {}
                     _ = phase.changed() => {}
                 }
@@ -177,105 +90,180 @@ struct Simulated {
     encoded: Option<FinishedRun>,
 }
 
+/// What becomes of a run once its simulation thread has ended.
+enum Settled {
+    /// Store this result.
+    Store(FinishedRun),
+    /// Shutdown stopped it part-way: back to the queue.
+    HandBack,
+    /// Another worker holds the run now: drop the result.
+    Discard,
+}
+
 /// Runs one claimed run to its end and stores the result (or hands the run back).
-async fn execute(service: &Service, claim: Claim) {
-    let control = service.running().insert(&claim.run_id);
-    let events = service.events().clone();
-    let running_event = |progress: f64| RunEvent {
+async fn execute(context: &WorkerContext, claim: Claim) {
+    let control = context.running.insert(&claim.run_id);
+    context.events.publish(running_event(&claim, 0.0));
+    info!("run started");
+    let simulation = spawn_simulation(context, &claim, control.clone());
+    let joined = renew_until_done(context, &claim, &control, simulation).await;
+    match settle(joined, &control) {
+        Settled::Discard => warn!("lease lost: the result is discarded"),
+        Settled::HandBack => match queue::release(&context.store, &claim).await {
+            Ok(_) => info!("run handed back to the queue at shutdown"),
+            Err(error) => {
+                warn!(%error, "handing a run back failed; its lease will expire")
+            }
+        },
+        Settled::Store(finished) => store_result(context, &claim, &finished).await,
+    }
+    context.running.remove(&claim.run_id);
+}
+
+/// A `running` event of `claim` at `progress` (0 to 1).
+fn running_event(claim: &Claim, progress: f64) -> RunEvent {
+    RunEvent {
         id: claim.run_id.clone(),
         status: RunStatus::Running,
         outcome: None,
         sim_time_s: progress * claim.duration_s,
         duration_s: claim.duration_s,
         progress,
-    };
-    events.publish(running_event(0.0));
-    info!("run started");
+    }
+}
 
+/// Starts the simulation of `claim` on a blocking thread, at a lowered priority.
+fn spawn_simulation(
+    context: &WorkerContext,
+    claim: &Claim,
+    control: Arc<RunControl>,
+) -> tokio::task::JoinHandle<Simulated> {
     let scenario_json = claim.scenario_json.clone();
-    let thread_control = control.clone();
-    let thread_events = events.clone();
+    let events = context.events.clone();
     let run_id = claim.run_id.clone();
-    let time_limit = service.config().run_timeout();
+    let time_limit = context.run_timeout;
     let duration_s = claim.duration_s;
     let span = tracing::Span::current();
-    let simulation = tokio::task::spawn_blocking(move || {
+    tokio::task::spawn_blocking(move || {
         let _span = span.enter();
         lower_thread_priority();
-        let started = Instant::now();
-        let scenario = parse_scenario(&scenario_json);
-        let result = match &scenario {
-            Ok(scenario) => {
-                let mut last_published = (0.0f64, Instant::now());
-                rovlab_sim::run_with(scenario, &mut |progress| {
-                    let fraction = if progress.duration_s > 0.0 {
-                        (progress.sim_time_s / progress.duration_s).clamp(0.0, 1.0)
-                    } else {
-                        1.0
-                    };
-                    thread_control.set_progress(fraction);
-                    if fraction - last_published.0 >= 0.01
-                        || last_published.1.elapsed() >= PROGRESS_INTERVAL
-                    {
-                        last_published = (fraction, Instant::now());
-                        thread_events.publish(RunEvent {
-                            id: run_id.clone(),
-                            status: RunStatus::Running,
-                            outcome: None,
-                            sim_time_s: progress.sim_time_s,
-                            duration_s: progress.duration_s,
-                            progress: fraction,
-                        });
-                    }
-                    if started.elapsed() > time_limit {
-                        thread_control.request_stop(StopReason::TimedOut);
-                    }
-                    thread_control.stop_reason().is_some()
-                })
-                .map_err(|error| format!("the stored scenario is invalid: {error}"))
-            }
-            Err(error) => Err(format!("the stored scenario is invalid: {error}")),
-        };
-        let wall_time = started.elapsed();
-        // Encoding is CPU work too: do it here, not on the runtime.
-        let encoded = result
-            .as_ref()
-            .ok()
-            .zip(scenario.as_ref().ok())
-            .map(|(result, scenario)| {
-                encode_result(
-                    scenario,
-                    result,
-                    thread_control.stop_reason(),
-                    time_limit,
-                    wall_time,
-                    duration_s,
-                )
-            });
-        Simulated {
-            result,
-            wall_time,
-            encoded,
-        }
-    });
+        simulate(
+            &scenario_json,
+            &control,
+            &events,
+            &run_id,
+            time_limit,
+            duration_s,
+        )
+    })
+}
 
+/// Simulates a stored scenario, publishing progress and stopping when `control` says so, then
+/// encodes the result (encoding is CPU work too: it is done here, not on the runtime).
+fn simulate(
+    scenario_json: &str,
+    control: &RunControl,
+    events: &EventBus,
+    run_id: &str,
+    time_limit: Duration,
+    duration_s: f64,
+) -> Simulated {
+    let started = Instant::now();
+    let scenario = parse_scenario(scenario_json);
+    let result = match &scenario {
+        Ok(scenario) => {
+            let mut stop = progress_reporter(control, events, run_id, started, time_limit);
+            rovlab_sim::run_with(scenario, &mut stop)
+                .map_err(|error| format!("the stored scenario is invalid: {error}"))
+        }
+        Err(error) => Err(format!("the stored scenario is invalid: {error}")),
+    };
+    let wall_time = started.elapsed();
+    let encoded = result
+        .as_ref()
+        .ok()
+        .zip(scenario.as_ref().ok())
+        .map(|(result, scenario)| {
+            encode_result(
+                scenario,
+                result,
+                control.stop_reason(),
+                time_limit,
+                wall_time,
+                duration_s,
+            )
+        });
+    Simulated {
+        result,
+        wall_time,
+        encoded,
+    }
+}
+
+/// The core's stop closure: records progress, publishes it every whole percent or
+/// [`PROGRESS_INTERVAL`], enforces the wall-time limit, and answers whether to stop.
+fn progress_reporter<'a>(
+    control: &'a RunControl,
+    events: &'a EventBus,
+    run_id: &'a str,
+    started: Instant,
+    time_limit: Duration,
+) -> impl FnMut(rovlab_sim::experiment::simulation::Progress) -> bool + 'a {
+    let mut last_published = (0.0f64, Instant::now());
+    move |progress| {
+        let fraction = if progress.duration_s > 0.0 {
+            (progress.sim_time_s / progress.duration_s).clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+        control.set_progress(fraction);
+        if fraction - last_published.0 >= 0.01 || last_published.1.elapsed() >= PROGRESS_INTERVAL {
+            last_published = (fraction, Instant::now());
+            events.publish(RunEvent {
+                id: run_id.to_string(),
+                status: RunStatus::Running,
+                outcome: None,
+                sim_time_s: progress.sim_time_s,
+                duration_s: progress.duration_s,
+                progress: fraction,
+            });
+        }
+        if started.elapsed() > time_limit {
+            control.request_stop(StopReason::TimedOut);
+        }
+        control.stop_reason().is_some()
+    }
+}
+
+/// Renews the lease every third of it until the simulation ends; a lost lease or a cancellation
+/// seen in the database asks the simulation to stop.
+async fn renew_until_done(
+    context: &WorkerContext,
+    claim: &Claim,
+    control: &RunControl,
+    simulation: tokio::task::JoinHandle<Simulated>,
+) -> Result<Simulated, JoinError> {
     let mut simulation = std::pin::pin!(simulation);
-    let lease = service.config().lease();
+    let lease = context.lease;
     let mut renew = tokio::time::interval(lease / 3);
     renew.reset();
-    let outcome = loop {
+    loop {
         tokio::select! {
             joined = &mut simulation => break joined,
-            _ = renew.tick() => match queue::renew(service.store(), &claim, lease, control.progress()).await {
+            _ = renew.tick() => match queue::renew(&context.store, claim, lease, control.progress()).await {
                 Ok(Renewal::Renewed { cancel_requested: true }) => control.request_stop(StopReason::Cancelled),
                 Ok(Renewal::Renewed { .. }) => {}
                 Ok(Renewal::Lost) => control.request_stop(StopReason::LeaseLost),
                 Err(error) => warn!(%error, "renewing a lease failed"),
             },
         }
-    };
+    }
+}
 
-    let finished = match outcome {
+/// Decides what becomes of a simulation's result, given how its thread ended and why (if at all)
+/// it was asked to stop.
+fn settle(joined: Result<Simulated, JoinError>, control: &RunControl) -> Settled {
+    match joined {
         Ok(Simulated {
             encoded: Some(mut finished),
             wall_time,
@@ -283,77 +271,64 @@ async fn execute(service: &Service, claim: Claim) {
         }) => {
             // The stop reason may have been set after the core finished a complete run.
             match control.stop_reason() {
-                Some(StopReason::Shutdown) if finished.status != RunStatus::Done => None,
-                Some(StopReason::LeaseLost) => {
-                    warn!("lease lost: the result is discarded");
-                    service.running().remove(&claim.run_id);
-                    return;
+                Some(StopReason::Shutdown) if finished.status != RunStatus::Done => {
+                    Settled::HandBack
                 }
+                Some(StopReason::LeaseLost) => Settled::Discard,
                 _ => {
                     finished.wall_time_s = wall_time.as_secs_f64();
-                    Some(finished)
+                    Settled::Store(finished)
                 }
             }
         }
         Ok(Simulated {
             result, wall_time, ..
-        }) => Some(failed(result.err().unwrap_or_default(), wall_time)),
-        Err(join_error) => {
-            let message = match join_error.try_into_panic() {
-                Ok(payload) => payload
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| payload.downcast_ref::<String>().cloned())
-                    .unwrap_or_else(|| "unknown panic".into()),
-                Err(error) => error.to_string(),
-            };
-            Some(failed(
-                format!("the simulation panicked: {message}"),
-                Duration::ZERO,
-            ))
-        }
-    };
-
-    match finished {
-        None => match queue::release(service.store(), &claim).await {
-            Ok(_) => info!("run handed back to the queue at shutdown"),
-            Err(error) => {
-                warn!(%error, "handing a run back failed; its lease will expire")
-            }
-        },
-        Some(finished) => match queue::finish(service.store(), &claim, &finished).await {
-            Ok(true) => {
-                let counters = service.counters();
-                let slot = RunStatus::ALL
-                    .iter()
-                    .position(|s| *s == finished.status)
-                    .unwrap_or(3);
-                counters.finished[slot].fetch_add(1, Ordering::Relaxed);
-                counters
-                    .wall_time_micros
-                    .fetch_add((finished.wall_time_s * 1e6) as u64, Ordering::Relaxed);
-                info!(
-                    status = finished.status.as_str(),
-                    wall_time_s = finished.wall_time_s,
-                    "run ended"
-                );
-                events.publish(RunEvent {
-                    outcome: finished.outcome,
-                    status: finished.status,
-                    progress: finished.progress,
-                    sim_time_s: finished.progress * claim.duration_s,
-                    ..running_event(finished.progress)
-                });
-            }
-            Ok(false) => {
-                warn!("the claim was no longer current: the result is discarded")
-            }
-            Err(error) => {
-                warn!(%error, "storing a result failed; its lease will expire and it will rerun")
-            }
-        },
+        }) => Settled::Store(failed(result.err().unwrap_or_default(), wall_time)),
+        Err(join_error) => Settled::Store(failed(
+            format!("the simulation panicked: {}", panic_message(join_error)),
+            Duration::ZERO,
+        )),
     }
-    service.running().remove(&claim.run_id);
+}
+
+fn panic_message(join_error: JoinError) -> String {
+    match join_error.try_into_panic() {
+        Ok(payload) => payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown panic".into()),
+        Err(error) => error.to_string(),
+    }
+}
+
+/// Stores an ended run's result (if the claim is still ours), counts it and announces it.
+async fn store_result(context: &WorkerContext, claim: &Claim, finished: &FinishedRun) {
+    match queue::finish(&context.store, claim, finished).await {
+        Ok(true) => {
+            context
+                .telemetry
+                .run_finished(finished.status, finished.wall_time_s);
+            info!(
+                status = finished.status.as_str(),
+                wall_time_s = finished.wall_time_s,
+                "run ended"
+            );
+            context.events.publish(RunEvent {
+                outcome: finished.outcome,
+                status: finished.status,
+                progress: finished.progress,
+                sim_time_s: finished.progress * claim.duration_s,
+                ..running_event(claim, finished.progress)
+            });
+        }
+        Ok(false) => {
+            warn!("the claim was no longer current: the result is discarded")
+        }
+        Err(error) => {
+            warn!(%error, "storing a result failed; its lease will expire and it will rerun")
+        }
+    }
 }
 
 /// Simulations yield the CPU to the async runtime: with as many workers as cores, a submission

@@ -31,7 +31,6 @@ use rovlab_sim::plant::thrusters::cubic;
 use super::error::ApiError;
 use super::rest::Params;
 use crate::service::{MAX_COMPARED_RUNS, RunView, Service, ServiceError, TraceRequest};
-use crate::trace_codec::decode_chunk;
 
 /// Traces longer than this are reduced (min/max, every peak kept) before drawing, so a figure
 /// of a very long run does not hold every row of every channel in memory at once.
@@ -65,12 +64,6 @@ pub(crate) enum FigureError {
 impl From<ServiceError> for FigureError {
     fn from(error: ServiceError) -> Self {
         FigureError::Service(error)
-    }
-}
-
-impl From<sqlx::Error> for FigureError {
-    fn from(error: sqlx::Error) -> Self {
-        FigureError::Service(error.into())
     }
 }
 
@@ -208,13 +201,7 @@ pub(crate) async fn experiment_figure(
     let experiment = state.service.get_experiment(&id).await?;
     let mut loaded = Vec::with_capacity(experiment.runs.len());
     for member in &experiment.runs {
-        if state
-            .service
-            .store()
-            .trace_info(&member.id)
-            .await?
-            .is_none()
-        {
+        if state.service.trace_shape(&member.id).await?.is_none() {
             continue;
         }
         let run = state.service.get_run(&member.id).await?;
@@ -280,7 +267,7 @@ pub(crate) async fn compare_figure(
             }
             Err(error) => return Err(error.into()),
         };
-        if state.service.store().trace_info(id).await?.is_none() {
+        if state.service.trace_shape(id).await?.is_none() {
             return Err(ServiceError::Conflict {
                 field: format!("runs[{index}]"),
                 rule: format!("the run is {} and has no trace", run.status.as_str()),
@@ -406,7 +393,7 @@ impl FigureState {
         label: String,
     ) -> Result<LoadedRun, ServiceError> {
         let (pickup_time_s, thrust_limits) = scenario_marks(&run.scenario);
-        let Some(info) = self.service.store().trace_info(&run.id).await? else {
+        let Some(shape) = self.service.trace_shape(&run.id).await? else {
             return Err(ServiceError::Conflict {
                 field: "id".into(),
                 rule: format!("the run is {} and has no trace", run.status.as_str()),
@@ -419,28 +406,32 @@ impl FigureState {
                     Figure::Solver => SeriesKind::SolveTime,
                     _ => SeriesKind::IdentifiedParameter,
                 };
-                for (name, time_s, values) in self.stored_series(&run.id).await? {
-                    if let Some((kind, name, unit, scale)) = series_kind(&name)
+                for stored in self.service.decoded_series(&run.id).await? {
+                    if let Some((kind, name, unit, scale)) = series_kind(&stored.name)
                         && kind == wanted
                     {
                         series = series.with_series(NamedSeries {
                             kind,
                             name,
                             unit: unit.into(),
-                            time_s,
-                            values: values.into_iter().map(|value| value * scale).collect(),
+                            time_s: stored.time_s,
+                            values: stored
+                                .values
+                                .into_iter()
+                                .map(|value| value * scale)
+                                .collect(),
                         });
                     }
                 }
             }
             _ => {
-                let channels: Vec<String> = info
+                let channels: Vec<String> = shape
                     .columns
                     .iter()
                     .filter(|channel| wanted_channel(figure, channel))
                     .cloned()
                     .collect();
-                let max_points = if info.row_count > MAX_TRACE_ROWS {
+                let max_points = if shape.rows > MAX_TRACE_ROWS {
                     MAX_TRACE_ROWS as u32
                 } else {
                     0
@@ -466,23 +457,6 @@ impl FigureState {
             pickup_time_s,
             thrust_limits,
         })
-    }
-
-    /// The extra series a run reported (identified parameters and the like), by name.
-    async fn stored_series(
-        &self,
-        run_id: &str,
-    ) -> Result<Vec<(String, Vec<f64>, Vec<f64>)>, ServiceError> {
-        let rows = self.service.store().series(run_id).await?;
-        let mut series = Vec::with_capacity(rows.len());
-        for row in rows {
-            series.push((
-                row.name,
-                decode_chunk(&row.time, row.points)?,
-                decode_chunk(&row.value, row.points)?,
-            ));
-        }
-        Ok(series)
     }
 }
 

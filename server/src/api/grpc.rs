@@ -8,12 +8,12 @@ use tonic::{Request, Response, Status};
 use rovlab_sim::experiment::table::Units;
 
 use super::error::to_status;
+use crate::domain::{RunOutcome, RunStatus};
 use crate::pb;
 use crate::service::{
     Comparison, ComparisonRequest, ExperimentRequest, ExperimentView, ListRuns, RunEvent,
     RunOverride, RunRequest, RunView, Service, ServiceError, Sweep, TraceRequest,
 };
-use crate::store::{RunOutcome, RunStatus};
 
 /// Trace chunks stay under 1 MB: samples per chunk across its channels (9 bytes each on the wire).
 const TRACE_CHUNK_SAMPLES: usize = 100_000;

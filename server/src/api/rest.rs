@@ -20,12 +20,12 @@ use utoipa::OpenApi;
 use rovlab_sim::experiment::table::Units;
 
 use super::error::{ApiError, Problem};
+use crate::domain::RunStatus;
 use crate::service::{
     Comparison, ComparisonRequest, ExperimentRequest, ExperimentView, ListRuns, MetricsView, Page,
     RunEvent, RunRequest, RunView, SeriesView, Service, ServiceError, Submitted,
     SubmittedExperiment, TraceData, TraceRequest,
 };
-use crate::store::RunStatus;
 
 type ApiResult<T> = Result<T, ApiError>;
 

@@ -7,7 +7,8 @@
 use serde::Serialize;
 use tokio::sync::broadcast;
 
-use crate::store::{RunOutcome, RunRecord, RunStatus};
+use crate::domain::{RunOutcome, RunStatus};
+use crate::store::RunRecord;
 
 /// Progress or a status change of one run.
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]

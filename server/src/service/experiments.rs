@@ -1,0 +1,216 @@
+//! Experiments (batches of runs submitted together) and comparison tables over runs.
+
+use rovlab_sim::experiment::metrics::Metrics;
+use rovlab_sim::experiment::table::{Units, comparison_table};
+
+use super::views::{Comparison, ExperimentRunView, ExperimentView, Page, SubmittedExperiment};
+use super::{
+    ExperimentRequest, MAX_COMPARED_RUNS, Service, ServiceError, not_empty, page_size, page_token,
+    parse_page_token, request,
+};
+use crate::clock::{new_id, rfc3339};
+use crate::domain::RunStatus;
+use crate::store::{ExperimentRecord, InsertOutcome, NewExperiment, NewRun};
+
+#[derive(Debug, Clone, Default)]
+pub struct ComparisonRequest {
+    pub experiment_id: Option<String>,
+    pub run_ids: Vec<String>,
+    pub units: Option<String>,
+}
+
+impl Service {
+    /// Queues a batch of runs in one transaction.
+    pub async fn submit_experiment(
+        &self,
+        request: ExperimentRequest,
+    ) -> Result<SubmittedExperiment, ServiceError> {
+        self.check_accepting()?;
+        let name = request.name.clone().unwrap_or_default();
+        request::validate_name(&name, "name")?;
+        request::validate_tags(&request.tags, "tags")?;
+        let runs = request::resolve_experiment(&request, self.inner.config.max_experiment_runs)?;
+        let experiment = NewExperiment {
+            id: new_id("exp"),
+            name: name.clone(),
+            tags: request.tags.clone(),
+            request_json: serde_json::to_string(&request).unwrap_or_default(),
+        };
+        let new_runs: Vec<NewRun> = runs
+            .iter()
+            .enumerate()
+            .map(|(position, run)| {
+                let run_name = if name.is_empty() {
+                    run.label.clone()
+                } else {
+                    format!("{name}: {}", run.label)
+                };
+                self.new_run(run, Some(position as i64), run_name, request.tags.clone())
+            })
+            .collect();
+        match self
+            .inner
+            .store
+            .insert_runs(Some(&experiment), &new_runs, self.inner.config.max_queue)
+            .await?
+        {
+            InsertOutcome::QueueFull { queued } => Err(Self::queue_full(queued)),
+            _ => {
+                self.inner.telemetry.runs_submitted(new_runs.len());
+                for _ in &new_runs {
+                    self.inner.work.notify_one();
+                }
+                Ok(SubmittedExperiment {
+                    id: experiment.id,
+                    run_ids: new_runs.into_iter().map(|run| run.id).collect(),
+                })
+            }
+        }
+    }
+
+    pub(super) async fn experiment_record(
+        &self,
+        id: &str,
+    ) -> Result<ExperimentRecord, ServiceError> {
+        self.inner
+            .store
+            .get_experiment(id)
+            .await?
+            .ok_or_else(|| ServiceError::NotFound {
+                what: "experiment",
+                id: id.to_string(),
+            })
+    }
+
+    async fn experiment_view(
+        &self,
+        experiment: ExperimentRecord,
+    ) -> Result<ExperimentView, ServiceError> {
+        let runs = self.inner.store.runs_of_experiment(&experiment.id).await?;
+        let ended = runs.iter().filter(|run| run.status.is_terminal()).count();
+        let status = if ended == runs.len() {
+            "done"
+        } else if ended > 0 || runs.iter().any(|run| run.status == RunStatus::Running) {
+            "running"
+        } else {
+            "queued"
+        };
+        Ok(ExperimentView {
+            id: experiment.id,
+            name: experiment.name,
+            tags: experiment.tags,
+            status: status.to_string(),
+            runs: runs
+                .into_iter()
+                .map(|run| ExperimentRunView {
+                    id: run.id,
+                    status: run.status,
+                    outcome: run.outcome,
+                    controller: run.controller,
+                    label: run.label,
+                })
+                .collect(),
+            created_at: rfc3339(experiment.created_ms),
+        })
+    }
+
+    pub async fn get_experiment(&self, id: &str) -> Result<ExperimentView, ServiceError> {
+        let experiment = self.experiment_record(id).await?;
+        self.experiment_view(experiment).await
+    }
+
+    pub async fn list_experiments(
+        &self,
+        size: Option<u32>,
+        token: Option<String>,
+    ) -> Result<Page<ExperimentView>, ServiceError> {
+        let limit = page_size(size)?;
+        let before = parse_page_token(token.as_deref())?;
+        let mut experiments = self.inner.store.list_experiments(before, limit + 1).await?;
+        let next_page_token = if experiments.len() > limit as usize {
+            experiments.truncate(limit as usize);
+            experiments.last().map(|e| page_token(e.seq))
+        } else {
+            None
+        };
+        let mut items = Vec::with_capacity(experiments.len());
+        for experiment in experiments {
+            items.push(self.experiment_view(experiment).await?);
+        }
+        Ok(Page {
+            items,
+            next_page_token,
+        })
+    }
+
+    /// Table 1 for an experiment (its runs in order, labelled by their column label) or for any
+    /// runs (labelled by controller). Runs without metrics yet have empty columns.
+    pub async fn comparison(&self, request: ComparisonRequest) -> Result<Comparison, ServiceError> {
+        let units = match request.units.as_deref() {
+            None => Units::Si,
+            Some(name) => Units::parse(name)
+                .ok_or_else(|| ServiceError::invalid("units", "must be si or paper"))?,
+        };
+        let experiment_id = not_empty(request.experiment_id);
+        let columns: Vec<(String, String)> = match (experiment_id, request.run_ids.is_empty()) {
+            (Some(_), false) => {
+                return Err(ServiceError::invalid(
+                    "runs",
+                    "give an experiment or runs, not both",
+                ));
+            }
+            (None, true) => return Err(ServiceError::invalid("runs", "give at least one run id")),
+            (Some(id), true) => {
+                self.experiment_record(&id).await?;
+                self.inner
+                    .store
+                    .runs_of_experiment(&id)
+                    .await?
+                    .into_iter()
+                    .map(|run| (run.id, run.label))
+                    .collect()
+            }
+            (None, false) => {
+                if request.run_ids.len() > MAX_COMPARED_RUNS {
+                    return Err(ServiceError::invalid(
+                        "runs",
+                        format!("at most {MAX_COMPARED_RUNS} runs"),
+                    ));
+                }
+                let mut columns = Vec::new();
+                for (i, id) in request.run_ids.iter().enumerate() {
+                    let run = self.inner.store.get_run(id).await?.ok_or_else(|| {
+                        ServiceError::invalid(format!("runs[{i}]"), format!("no run has id {id:?}"))
+                    })?;
+                    columns.push((run.id, run.controller));
+                }
+                columns
+            }
+        };
+        let mut metrics = Vec::with_capacity(columns.len());
+        for (id, _) in &columns {
+            let rows = self.inner.store.metrics(id).await?;
+            let mut m = Metrics::default();
+            for row in rows {
+                if row.paper {
+                    &mut m.paper_units
+                } else {
+                    &mut m.values
+                }
+                .insert(row.name, row.value.unwrap_or(f64::NAN));
+            }
+            metrics.push(m);
+        }
+        let labelled: Vec<(String, &Metrics)> = columns
+            .iter()
+            .zip(&metrics)
+            .map(|((_, label), metrics)| (label.clone(), metrics))
+            .collect();
+        let table = comparison_table(&labelled, units);
+        Ok(Comparison {
+            run_ids: columns.into_iter().map(|(id, _)| id).collect(),
+            units,
+            table,
+        })
+    }
+}
