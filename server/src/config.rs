@@ -112,6 +112,30 @@ pub struct Config {
     /// OUT_OF_RANGE.
     #[arg(long, env = "ROVLAB_MAX_GRPC_MESSAGE_BYTES", default_value_t = 16 << 20)]
     pub max_grpc_message_bytes: usize,
+
+    /// Most trace points (rows × channels) one run may store; a scenario over it is refused at
+    /// submission (422 naming `simulation.trace_decimation`). 10 million points is 80 MB decoded.
+    #[arg(long, env = "ROVLAB_MAX_TRACE_POINTS", default_value_t = 10_000_000)]
+    pub max_trace_points: usize,
+
+    /// Most bytes one submission may store: its request, scenarios and run overrides (a batch
+    /// stores its base scenario once and each run's changes to it).
+    #[arg(long, env = "ROVLAB_MAX_REQUEST_STORED_BYTES", default_value_t = 16 << 20)]
+    pub max_request_stored_bytes: usize,
+
+    /// Most runs one client (its token, or else its IP address) may have queued; over it
+    /// submissions get 429 with Retry-After. 0 turns the quota off.
+    #[arg(
+        long,
+        env = "ROVLAB_MAX_QUEUED_RUNS_PER_CLIENT",
+        default_value_t = 5_000
+    )]
+    pub max_queued_runs_per_client: usize,
+
+    /// Trace reads (REST, gRPC, figures) decoded at once; beyond it a read gets 503 with
+    /// Retry-After.
+    #[arg(long, env = "ROVLAB_MAX_CONCURRENT_TRACE_READS", default_value_t = 4)]
+    pub max_concurrent_trace_reads: usize,
 }
 
 /// A configuration value that must not be shown: `Debug` prints `[redacted]`.
@@ -186,6 +210,21 @@ impl Config {
         }
         if self.max_grpc_message_bytes < 1024 {
             return Err("--max-grpc-message-bytes must be at least 1024".into());
+        }
+        self.validate_read_limits()?;
+        Ok(())
+    }
+
+    /// The caps on what one request may store or read.
+    fn validate_read_limits(&self) -> Result<(), String> {
+        if self.max_trace_points < 1000 {
+            return Err("--max-trace-points must be at least 1000".into());
+        }
+        if self.max_request_stored_bytes < 1024 {
+            return Err("--max-request-stored-bytes must be at least 1024".into());
+        }
+        if !(1..=1024).contains(&self.max_concurrent_trace_reads) {
+            return Err("--max-concurrent-trace-reads must be 1 to 1024".into());
         }
         Ok(())
     }

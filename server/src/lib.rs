@@ -12,6 +12,7 @@ pub mod config;
 pub mod domain;
 pub mod queue;
 pub mod run_control;
+pub mod scenario_patch;
 pub mod service;
 pub mod store;
 pub mod telemetry;

@@ -86,24 +86,44 @@ pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
          started_ms = ?, progress = 0 \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
-         RETURNING id, attempts, scenario_json, duration_s",
+         RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s",
     )
     .bind(&token)
     .bind(lease_end(lease))
     .bind(now_ms())
     .fetch_optional(&mut *tx)
     .await?;
+    let Some(row) = row else {
+        tx.commit().await?;
+        return Ok(None);
+    };
+    let patch: Option<String> = row.try_get("scenario_patch_json")?;
+    let base: Option<String> = match &patch {
+        Some(_) => sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = ?")
+            .bind(row.try_get::<Option<String>, _>("experiment_id")?)
+            .fetch_optional(&mut *tx)
+            .await?
+            .flatten(),
+        None => None,
+    };
     tx.commit().await?;
-    row.map(|row| {
-        Ok(Claim {
-            run_id: row.try_get("id")?,
-            token,
-            attempt: row.try_get("attempts")?,
-            scenario_json: row.try_get("scenario_json")?,
-            duration_s: row.try_get("duration_s")?,
-        })
-    })
-    .transpose()
+    let scenario_json = match (patch, base) {
+        (Some(patch), Some(base)) => crate::scenario_patch::rebuild(&base, &patch)
+            .map_err(|error| sqlx::Error::Decode(error.into()))?,
+        (Some(_), None) => {
+            return Err(sqlx::Error::Decode(
+                "a run stored as a patch has no base scenario".into(),
+            ));
+        }
+        (None, _) => row.try_get("scenario_json")?,
+    };
+    Ok(Some(Claim {
+        run_id: row.try_get("id")?,
+        token,
+        attempt: row.try_get("attempts")?,
+        scenario_json,
+        duration_s: row.try_get("duration_s")?,
+    }))
 }
 
 /// Extends the lease of a claim and records its progress; tells whether cancellation was asked.

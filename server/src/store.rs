@@ -41,6 +41,8 @@ pub struct RunRecord {
     pub name: String,
     pub tags: Vec<String>,
     pub controller: String,
+    /// The run's whole scenario; empty in listings ([`Store::list_runs`],
+    /// [`Store::runs_of_experiment`]), which read summaries only.
     pub scenario_json: String,
     pub scenario_hash: String,
     pub code_version: String,
@@ -60,6 +62,30 @@ pub struct RunRecord {
 const RUN_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
      wall_time_s, created_ms, started_ms, finished_ms";
+
+/// [`RUN_COLUMNS`] without the scenario: what listings read.
+const RUN_SUMMARY_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, '' AS scenario_json, \
+     scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
+     wall_time_s, created_ms, started_ms, finished_ms";
+
+/// A run's scenario, with the patch and its batch's base when it is stored as one.
+const RUN_SCENARIO_COLUMNS: &str = "scenario_patch_json, \
+     (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json";
+
+/// The whole scenario JSON of a run row read with [`RUN_SCENARIO_COLUMNS`].
+fn whole_scenario(row: &SqliteRow, stored: String) -> DbResult<String> {
+    let patch: Option<String> = row.try_get("scenario_patch_json")?;
+    let base: Option<String> = row.try_get("base_scenario_json")?;
+    match (patch, base) {
+        (Some(patch), Some(base)) => crate::scenario_patch::rebuild(&base, &patch)
+            .map_err(|error| decode_error("scenario_patch_json", &error)),
+        (Some(_), None) => Err(decode_error(
+            "base_scenario_json",
+            "missing for a run stored as a patch",
+        )),
+        (None, _) => Ok(stored),
+    }
+}
 
 fn run_from_row(row: &SqliteRow) -> DbResult<RunRecord> {
     let status: String = row.try_get("status")?;
@@ -122,12 +148,31 @@ pub struct NewRun {
     pub request_hash: Option<String>,
 }
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct NewExperiment {
     pub id: String,
     pub name: String,
     pub tags: Vec<String>,
     pub request_json: String,
+    /// The scenario its runs' patches apply to.
+    pub base_scenario_json: Option<String>,
+    pub idempotency_key: Option<String>,
+    pub request_hash: Option<String>,
+}
+
+/// What [`Store::insert_batch`] stores beside the runs, and the limits it checks inside its
+/// transaction.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct BatchOptions<'a> {
+    /// Per run (in order), when given: its scenario as replacements of the experiment's base
+    /// scenario (its `scenario_json` is then not stored); see [`crate::scenario_patch`].
+    pub scenario_patches: &'a [Option<String>],
+    /// Who submitted the runs, for the per-client quota of queued runs.
+    pub client: Option<&'a str>,
+    /// Most runs queued in all.
+    pub max_queue: usize,
+    /// Most runs queued by `client`; 0 is no limit.
+    pub max_per_client: usize,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -141,6 +186,15 @@ pub enum InsertOutcome {
     KeyReused,
     QueueFull {
         queued: i64,
+    },
+    /// The submitting client already has this many runs queued.
+    ClientQuota {
+        queued: i64,
+    },
+    /// The experiment's idempotency key was seen before with the same request: this is it.
+    ReplayedExperiment {
+        id: String,
+        run_ids: Vec<String>,
     },
 }
 
@@ -295,7 +349,26 @@ impl Store {
         runs: &[NewRun],
         max_queue: usize,
     ) -> DbResult<InsertOutcome> {
+        let options = BatchOptions {
+            max_queue,
+            ..Default::default()
+        };
+        self.insert_batch(experiment, runs, options).await
+    }
+
+    /// [`Store::insert_runs`] with scenario patches, a per-client quota, and the experiment's
+    /// idempotency key.
+    pub async fn insert_batch(
+        &self,
+        experiment: Option<&NewExperiment>,
+        runs: &[NewRun],
+        options: BatchOptions<'_>,
+    ) -> DbResult<InsertOutcome> {
+        let max_queue = options.max_queue;
         let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        if let Some(replayed) = replayed_experiment(&mut tx, experiment).await? {
+            return Ok(replayed);
+        }
         for run in runs {
             if let Some(key) = &run.idempotency_key {
                 let existing =
@@ -321,22 +394,43 @@ impl Store {
         if queued as usize + runs.len() > max_queue {
             return Ok(InsertOutcome::QueueFull { queued });
         }
+        if let Some(client) = options.client
+            && options.max_per_client > 0
+        {
+            let mine: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM runs WHERE status = 'queued' AND client = ?",
+            )
+            .bind(client)
+            .fetch_one(&mut *tx)
+            .await?;
+            if mine as usize + runs.len() > options.max_per_client {
+                return Ok(InsertOutcome::ClientQuota { queued: mine });
+            }
+        }
         let now = now_ms();
         if let Some(experiment) = experiment {
-            sqlx::query("INSERT INTO experiments (id, name, tags_json, request_json, created_ms) VALUES (?, ?, ?, ?, ?)")
-                .bind(&experiment.id)
-                .bind(&experiment.name)
-                .bind(serde_json::to_string(&experiment.tags).unwrap_or_else(|_| "[]".into()))
-                .bind(&experiment.request_json)
-                .bind(now)
-                .execute(&mut *tx)
-                .await?;
+            sqlx::query(
+                "INSERT INTO experiments (id, name, tags_json, request_json, base_scenario_json, \
+                 idempotency_key, request_hash, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(&experiment.id)
+            .bind(&experiment.name)
+            .bind(serde_json::to_string(&experiment.tags).unwrap_or_else(|_| "[]".into()))
+            .bind(&experiment.request_json)
+            .bind(&experiment.base_scenario_json)
+            .bind(&experiment.idempotency_key)
+            .bind(&experiment.request_hash)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
         }
-        for run in runs {
+        for (index, run) in runs.iter().enumerate() {
+            let patch = options.scenario_patches.get(index).cloned().flatten();
             let seq: i64 = sqlx::query_scalar(
                 "INSERT INTO runs (id, experiment_id, position, label, name, tags_json, controller, controller_key, \
-                 scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, created_ms) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
+                 scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, created_ms, \
+                 scenario_patch_json, client) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
             )
             .bind(&run.id)
             .bind(experiment.map(|e| e.id.as_str()))
@@ -346,13 +440,19 @@ impl Store {
             .bind(serde_json::to_string(&run.tags).unwrap_or_else(|_| "[]".into()))
             .bind(&run.controller)
             .bind(controller_key(&run.controller))
-            .bind(&run.scenario_json)
+            .bind(if patch.is_some() {
+                ""
+            } else {
+                run.scenario_json.as_str()
+            })
             .bind(&run.scenario_hash)
             .bind(&run.code_version)
             .bind(run.duration_s)
             .bind(&run.idempotency_key)
             .bind(&run.request_hash)
             .bind(now)
+            .bind(patch)
+            .bind(options.client)
             .fetch_one(&mut *tx)
             .await?;
             for tag in &run.tags {
@@ -368,12 +468,18 @@ impl Store {
     }
 
     pub async fn get_run(&self, id: &str) -> DbResult<Option<RunRecord>> {
-        let sql = format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?");
+        let sql = format!("SELECT {RUN_COLUMNS}, {RUN_SCENARIO_COLUMNS} FROM runs WHERE id = ?");
         let row = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(id)
             .fetch_optional(&self.reader)
             .await?;
-        row.as_ref().map(run_from_row).transpose()
+        row.as_ref()
+            .map(|row| {
+                let mut run = run_from_row(row)?;
+                run.scenario_json = whole_scenario(row, std::mem::take(&mut run.scenario_json))?;
+                Ok(run)
+            })
+            .transpose()
     }
 
     /// Runs newest first, strictly older than `before_seq` when given, at most `limit`.
@@ -383,8 +489,9 @@ impl Store {
         before_seq: Option<i64>,
         limit: u32,
     ) -> DbResult<Vec<RunRecord>> {
-        let mut query: QueryBuilder<Sqlite> =
-            QueryBuilder::new(format!("SELECT {RUN_COLUMNS} FROM runs WHERE 1 = 1"));
+        let mut query: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
+            "SELECT {RUN_SUMMARY_COLUMNS} FROM runs WHERE 1 = 1"
+        ));
         if let Some(status) = filter.status {
             query.push(" AND status = ").push_bind(status.as_str());
         }
@@ -414,7 +521,7 @@ impl Store {
 
     pub async fn runs_of_experiment(&self, experiment_id: &str) -> DbResult<Vec<RunRecord>> {
         let sql = format!(
-            "SELECT {RUN_COLUMNS} FROM runs WHERE experiment_id = ? ORDER BY position, seq"
+            "SELECT {RUN_SUMMARY_COLUMNS} FROM runs WHERE experiment_id = ? ORDER BY position, seq"
         );
         let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(experiment_id)
@@ -602,6 +709,37 @@ impl Store {
             .await?;
         Ok((row.try_get("raw")?, row.try_get("stored")?))
     }
+}
+
+/// The experiment an idempotency key was used for, when the key is `experiment`'s: the same
+/// experiment when the request matches, a conflict when it does not.
+async fn replayed_experiment(
+    tx: &mut sqlx::SqliteConnection,
+    experiment: Option<&NewExperiment>,
+) -> DbResult<Option<InsertOutcome>> {
+    let Some((key, hash)) =
+        experiment.and_then(|e| Some((e.idempotency_key.as_ref()?, &e.request_hash)))
+    else {
+        return Ok(None);
+    };
+    let Some(row) =
+        sqlx::query("SELECT id, request_hash FROM experiments WHERE idempotency_key = ?")
+            .bind(key)
+            .fetch_optional(&mut *tx)
+            .await?
+    else {
+        return Ok(None);
+    };
+    if row.try_get::<Option<String>, _>("request_hash")? != *hash {
+        return Ok(Some(InsertOutcome::KeyReused));
+    }
+    let id: String = row.try_get("id")?;
+    let run_ids =
+        sqlx::query_scalar("SELECT id FROM runs WHERE experiment_id = ? ORDER BY position, seq")
+            .bind(&id)
+            .fetch_all(&mut *tx)
+            .await?;
+    Ok(Some(InsertOutcome::ReplayedExperiment { id, run_ids }))
 }
 
 fn experiment_from_row(row: &SqliteRow) -> DbResult<ExperimentRecord> {

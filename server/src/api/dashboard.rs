@@ -15,6 +15,9 @@ pub fn router() -> Router {
     Router::new()
         .route("/", get(dashboard))
         .route("/dashboard", get(dashboard))
+        .route_layer(axum::middleware::from_fn(
+            super::extract::refuse_unknown_query,
+        ))
 }
 
 async fn dashboard() -> Response {

@@ -43,9 +43,10 @@ impl ApiError {
             ServiceError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ServiceError::NotFound { .. } => StatusCode::NOT_FOUND,
             ServiceError::Conflict { .. } => StatusCode::CONFLICT,
-            ServiceError::QueueFull { .. } | ServiceError::RateLimited { .. } => {
-                StatusCode::TOO_MANY_REQUESTS
-            }
+            ServiceError::QueueFull { .. }
+            | ServiceError::ClientQuota { .. }
+            | ServiceError::RateLimited { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ServiceError::Busy { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Unauthenticated { .. } => StatusCode::UNAUTHORIZED,
             ServiceError::Forbidden { .. } => StatusCode::FORBIDDEN,
             ServiceError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
@@ -62,6 +63,8 @@ impl ApiError {
             ServiceError::NotFound { .. } => "not-found",
             ServiceError::Conflict { .. } => "conflict",
             ServiceError::QueueFull { .. } => "queue-full",
+            ServiceError::ClientQuota { .. } => "client-quota",
+            ServiceError::Busy { .. } => "busy",
             ServiceError::RateLimited { .. } => "rate-limited",
             ServiceError::Unauthenticated { .. } => "unauthenticated",
             ServiceError::Forbidden { .. } => "forbidden",
@@ -121,9 +124,10 @@ pub fn to_status(error: ServiceError) -> tonic::Status {
         | ServiceError::TooLarge { .. } => Code::InvalidArgument,
         ServiceError::NotFound { .. } => Code::NotFound,
         ServiceError::Conflict { .. } => Code::FailedPrecondition,
-        ServiceError::QueueFull { .. } | ServiceError::RateLimited { .. } => {
-            Code::ResourceExhausted
-        }
+        ServiceError::QueueFull { .. }
+        | ServiceError::ClientQuota { .. }
+        | ServiceError::RateLimited { .. } => Code::ResourceExhausted,
+        ServiceError::Busy { .. } => Code::Unavailable,
         ServiceError::Unauthenticated { .. } => Code::Unauthenticated,
         ServiceError::Forbidden { .. } => Code::PermissionDenied,
         ServiceError::Unavailable => Code::Unavailable,

@@ -15,7 +15,7 @@
 use std::str::FromStr;
 
 use axum::Router;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -29,6 +29,7 @@ use rovlab_sim::experiment::scenario::PayloadAction;
 use rovlab_sim::plant::thrusters::cubic;
 
 use super::error::ApiError;
+use super::extract::ApiPath;
 use super::rest::Params;
 use crate::service::{MAX_COMPARED_RUNS, RunView, Service, ServiceError, TraceRequest};
 
@@ -46,6 +47,9 @@ pub fn router(service: Service) -> Router {
             get(experiment_figure),
         )
         .route("/v1/compare/figures/{file}", get(compare_figure))
+        .route_layer(axum::middleware::from_fn(
+            super::extract::refuse_unknown_query,
+        ))
         .with_state(state)
 }
 
@@ -170,7 +174,7 @@ impl FigureQuery {
 )]
 pub(crate) async fn run_figure(
     State(state): State<FigureState>,
-    Path((id, file)): Path<(String, String)>,
+    ApiPath((id, file)): ApiPath<(String, String)>,
     Params(params): Params<FigureQuery>,
 ) -> FigureResult {
     let figure = parse_figure(&file)?;
@@ -193,7 +197,7 @@ pub(crate) async fn run_figure(
 )]
 pub(crate) async fn experiment_figure(
     State(state): State<FigureState>,
-    Path((id, file)): Path<(String, String)>,
+    ApiPath((id, file)): ApiPath<(String, String)>,
     Params(params): Params<FigureQuery>,
 ) -> FigureResult {
     let figure = parse_figure(&file)?;
@@ -232,7 +236,7 @@ pub(crate) async fn experiment_figure(
 )]
 pub(crate) async fn compare_figure(
     State(state): State<FigureState>,
-    Path(file): Path<String>,
+    ApiPath(file): ApiPath<String>,
     Params(params): Params<FigureQuery>,
 ) -> FigureResult {
     let figure = parse_figure(&file)?;

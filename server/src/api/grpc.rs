@@ -12,7 +12,7 @@ use crate::domain::{RunOutcome, RunStatus};
 use crate::pb;
 use crate::service::{
     Comparison, ComparisonRequest, ExperimentRequest, ExperimentView, ListRuns, RunEvent,
-    RunOverride, RunRequest, RunView, Service, ServiceError, Sweep, TraceRequest,
+    RunOverride, RunRequest, RunSummary, RunView, Service, ServiceError, Sweep, TraceRequest,
 };
 
 /// Trace chunks stay under 1 MB: samples per chunk across its channels (9 bytes each on the wire).
@@ -37,6 +37,17 @@ impl GrpcApi {
             .max_encoding_message_size(limit)
     }
 
+    /// The submitting client, for the per-client quota (see `extract::client_identity`).
+    fn client<T>(&self, request: &Request<T>) -> String {
+        let peer = request
+            .extensions()
+            .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+            .map(|axum::extract::ConnectInfo(address)| *address)
+            .or_else(|| request.remote_addr());
+        let headers = request.metadata().clone().into_headers();
+        super::extract::client_identity(self.service.config(), &headers, peer)
+    }
+
     /// Parses an optional JSON text field, checking its size first.
     fn json_field(
         &self,
@@ -57,6 +68,11 @@ impl GrpcApi {
             .map(Some)
             .map_err(|error| ServiceError::malformed(field, format!("must be valid JSON: {error}")))
     }
+}
+
+/// proto3 cannot tell an unset `page_size` from 0: 0 asks for the default page.
+fn default_page_size(size: u32) -> Option<u32> {
+    (size != 0).then_some(size)
 }
 
 fn optional(text: String) -> Option<String> {
@@ -84,6 +100,32 @@ fn outcome_pb(outcome: Option<RunOutcome>) -> i32 {
 fn run_pb(run: RunView) -> pb::Run {
     pb::Run {
         scenario_json: serde_json::to_string(&run.scenario).unwrap_or_default(),
+        status: status_pb(run.status),
+        outcome: outcome_pb(run.outcome),
+        name: run.name,
+        tags: run.tags,
+        controller: run.controller,
+        experiment_id: run.experiment_id.unwrap_or_default(),
+        scenario_hash: run.scenario_hash,
+        code_version: run.code_version,
+        attempts: run.attempts.max(0) as u32,
+        created_at: run.created_at,
+        started_at: run.started_at.unwrap_or_default(),
+        finished_at: run.finished_at.unwrap_or_default(),
+        progress: run.progress,
+        error: run.error.unwrap_or_default(),
+        label: run.label,
+        duration_s: run.duration_s,
+        outcome_time_s: run.outcome_time_s,
+        wall_time_s: run.wall_time_s,
+        id: run.id,
+    }
+}
+
+/// A listed run: a `Run` without its scenario (`scenario_json` empty; GetRun has it).
+fn summary_pb(run: RunSummary) -> pb::Run {
+    pb::Run {
+        scenario_json: String::new(),
         status: status_pb(run.status),
         outcome: outcome_pb(run.outcome),
         name: run.name,
@@ -175,6 +217,7 @@ impl pb::experiments_server::Experiments for GrpcApi {
         &self,
         request: Request<pb::SubmitRunRequest>,
     ) -> Result<Response<pb::SubmitRunResponse>, Status> {
+        let client = self.client(&request);
         let message = request.into_inner();
         let run_request = (|| {
             Ok::<_, ServiceError>(RunRequest {
@@ -186,6 +229,7 @@ impl pb::experiments_server::Experiments for GrpcApi {
                 name: optional(message.name),
                 tags: message.tags,
                 idempotency_key: optional(message.idempotency_key),
+                client: Some(client),
             })
         })()
         .map_err(to_status)?;
@@ -224,13 +268,13 @@ impl pb::experiments_server::Experiments for GrpcApi {
                 controller: optional(message.controller),
                 tag: optional(message.tag),
                 experiment_id: optional(message.experiment_id),
-                page_size: Some(message.page_size),
+                page_size: default_page_size(message.page_size),
                 page_token: optional(message.page_token),
             })
             .await
             .map_err(to_status)?;
         Ok(Response::new(pb::ListRunsResponse {
-            runs: page.items.into_iter().map(run_pb).collect(),
+            runs: page.items.into_iter().map(summary_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),
         }))
     }
@@ -332,6 +376,7 @@ impl pb::experiments_server::Experiments for GrpcApi {
         &self,
         request: Request<pb::SubmitExperimentRequest>,
     ) -> Result<Response<pb::SubmitExperimentResponse>, Status> {
+        let client = self.client(&request);
         let message = request.into_inner();
         let experiment = (|| {
             let runs = match self.json_field("runs_json", &message.runs_json)? {
@@ -367,6 +412,8 @@ impl pb::experiments_server::Experiments for GrpcApi {
                 sweep,
                 name: optional(message.name),
                 tags: message.tags,
+                idempotency_key: optional(message.idempotency_key),
+                client: Some(client),
             })
         })()
         .map_err(to_status)?;
@@ -450,7 +497,10 @@ impl pb::experiments_server::Experiments for GrpcApi {
         let message = request.into_inner();
         let page = self
             .service
-            .list_experiments(Some(message.page_size), optional(message.page_token))
+            .list_experiments(
+                default_page_size(message.page_size),
+                optional(message.page_token),
+            )
             .await
             .map_err(to_status)?;
         Ok(Response::new(pb::ListExperimentsResponse {

@@ -4,7 +4,7 @@ use std::convert::Infallible;
 use std::time::Duration;
 
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, Path, Query, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, Query, Request, State};
 use axum::http::request::Parts;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
@@ -20,10 +20,11 @@ use utoipa::OpenApi;
 use rovlab_sim::experiment::table::Units;
 
 use super::error::{ApiError, Problem};
+use super::extract::{ApiPath, Client};
 use crate::domain::RunStatus;
 use crate::service::{
     Comparison, ComparisonRequest, ExperimentRequest, ExperimentView, ListRuns, MetricsView, Page,
-    RunEvent, RunRequest, RunView, SeriesView, Service, ServiceError, Submitted,
+    RunEvent, RunRequest, RunSummary, RunView, SeriesView, Service, ServiceError, Submitted,
     SubmittedExperiment, TraceData, TraceRequest,
 };
 
@@ -57,6 +58,9 @@ pub fn router(service: Service) -> Router {
     let streams = Router::new().route("/v1/runs/{id}/events", get(run_events));
     calls
         .merge(streams)
+        .route_layer(axum::middleware::from_fn(
+            super::extract::refuse_unknown_query,
+        ))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(body_limit))
@@ -74,7 +78,7 @@ pub fn router(service: Service) -> Router {
     modifiers(&CommonResponses),
     components(schemas(
         SseRunEvent, RunRequest, ExperimentRequest, Submitted, SubmittedExperiment, RunView, ExperimentView, MetricsView,
-        RunEvent, Problem, TableJson, TraceJson, SeriesView, Page<RunView>, Page<ExperimentView>
+        RunEvent, Problem, TableJson, TraceJson, SeriesView, RunSummary, Page<RunSummary>, Page<ExperimentView>
     ))
 )]
 pub struct ApiDoc;
@@ -286,6 +290,7 @@ fn text_response(content_type: &'static str, body: String) -> Response {
 )]
 async fn submit_run(
     State(service): State<Service>,
+    Client(client): Client,
     headers: HeaderMap,
     JsonBody(body): JsonBody,
 ) -> ApiResult<Response> {
@@ -302,12 +307,8 @@ async fn submit_run(
             ..Default::default()
         }
     };
-    if let Some(key) = headers.get("idempotency-key") {
-        let key = key
-            .to_str()
-            .map_err(|_| ServiceError::invalid("Idempotency-Key", "must be visible ASCII"))?;
-        request.idempotency_key = Some(key.to_string());
-    }
+    request.idempotency_key = idempotency_key(&headers)?;
+    request.client = Some(client);
     let submitted = service.submit_run(request).await?;
     let mut response = (StatusCode::ACCEPTED, Json(&submitted)).into_response();
     if let Ok(location) = HeaderValue::from_str(&format!("/v1/runs/{}", submitted.id)) {
@@ -319,6 +320,21 @@ async fn submit_run(
             .insert("idempotent-replayed", HeaderValue::from_static("true"));
     }
     Ok(response)
+}
+
+/// The `Idempotency-Key` header; errors name it `idempotency_key`, as the service and gRPC do.
+fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ServiceError> {
+    headers
+        .get("idempotency-key")
+        .map(|key| {
+            key.to_str().map(str::to_string).map_err(|_| {
+                ServiceError::invalid(
+                    "idempotency_key",
+                    "the Idempotency-Key header must be visible ASCII",
+                )
+            })
+        })
+        .transpose()
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
@@ -338,15 +354,15 @@ struct ListRunsQuery {
     page_token: Option<String>,
 }
 
-/// Runs, newest first, with keyset pagination.
+/// Runs, newest first, with keyset pagination: summaries (no scenario; `GET /v1/runs/{id}` has it).
 #[utoipa::path(
     get, path = "/v1/runs", params(ListRunsQuery),
-    responses((status = 200, body = Page<RunView>), (status = 422, body = Problem, content_type = "application/problem+json"))
+    responses((status = 200, body = Page<RunSummary>), (status = 422, body = Problem, content_type = "application/problem+json"))
 )]
 async fn list_runs(
     State(service): State<Service>,
     Params(query): Params<ListRunsQuery>,
-) -> ApiResult<Json<Page<RunView>>> {
+) -> ApiResult<Json<Page<RunSummary>>> {
     let page_size = parse_number(
         "page_size",
         query.page_size.as_deref(),
@@ -369,7 +385,7 @@ async fn list_runs(
 #[utoipa::path(get, path = "/v1/runs/{id}", params(("id" = String, Path)), responses((status = 200, body = RunView), (status = 404, body = Problem, content_type = "application/problem+json")))]
 async fn get_run(
     State(service): State<Service>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Json<RunView>> {
     Ok(Json(service.get_run(&id).await?))
 }
@@ -381,7 +397,7 @@ async fn get_run(
 )]
 async fn cancel_run(
     State(service): State<Service>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Json<RunView>> {
     Ok(Json(service.cancel_run(&id).await?))
 }
@@ -394,7 +410,7 @@ async fn cancel_run(
 )]
 async fn run_events(
     State(service): State<Service>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
     let events = service.watch_run(&id).await?;
     let mut last_status: Option<RunStatus> = None;
@@ -420,7 +436,7 @@ async fn run_events(
 )]
 async fn run_metrics(
     State(service): State<Service>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Json<MetricsView>> {
     Ok(Json(service.metrics(&id).await?))
 }
@@ -510,7 +526,7 @@ fn trace_csv(data: &TraceData) -> String {
 )]
 async fn run_trace(
     State(service): State<Service>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
     Params(query): Params<TraceQuery>,
 ) -> ApiResult<Response> {
     let format = parse_format(query.format.as_deref(), &[Format::Json, Format::Csv])?;
@@ -540,29 +556,41 @@ async fn run_trace(
 )]
 async fn run_series(
     State(service): State<Service>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Json<SeriesView>> {
     Ok(Json(service.series(&id).await?))
 }
 
 /// Queue a batch of runs. `{"preset": "paper"}` submits Table 1's suite; otherwise a base
 /// (`base` scenario, or `preset` with `controller`) with `runs` (merge patches) or a `sweep`.
+/// An `Idempotency-Key` header makes resubmission return the same experiment.
 #[utoipa::path(
     post, path = "/v1/experiments", request_body = ExperimentRequest,
+    params(("Idempotency-Key" = Option<String>, Header, description = "Resubmitting with the same key returns the same experiment")),
     responses(
+        (status = 409, description = "The key was used with another request", body = Problem, content_type = "application/problem+json"),
         (status = 202, body = SubmittedExperiment),
         (status = 400, body = Problem, content_type = "application/problem+json"), (status = 413, body = Problem, content_type = "application/problem+json"), (status = 422, body = Problem, content_type = "application/problem+json"), (status = 429, body = Problem, content_type = "application/problem+json"),
     )
 )]
 async fn submit_experiment(
     State(service): State<Service>,
+    Client(client): Client,
+    headers: HeaderMap,
     JsonBody(body): JsonBody,
 ) -> ApiResult<Response> {
-    let request: ExperimentRequest = from_value(body)?;
+    let mut request: ExperimentRequest = from_value(body)?;
+    request.idempotency_key = idempotency_key(&headers)?;
+    request.client = Some(client);
     let submitted = service.submit_experiment(request).await?;
     let mut response = (StatusCode::ACCEPTED, Json(&submitted)).into_response();
     if let Ok(location) = HeaderValue::from_str(&format!("/v1/experiments/{}", submitted.id)) {
         response.headers_mut().insert(header::LOCATION, location);
+    }
+    if submitted.replayed {
+        response
+            .headers_mut()
+            .insert("idempotent-replayed", HeaderValue::from_static("true"));
     }
     Ok(response)
 }
@@ -598,7 +626,7 @@ async fn list_experiments(
 #[utoipa::path(get, path = "/v1/experiments/{id}", params(("id" = String, Path)), responses((status = 200, body = ExperimentView), (status = 404, body = Problem, content_type = "application/problem+json")))]
 async fn get_experiment(
     State(service): State<Service>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Json<ExperimentView>> {
     Ok(Json(service.get_experiment(&id).await?))
 }
@@ -688,7 +716,7 @@ fn table_response(comparison: Comparison, format: Format) -> Response {
 )]
 async fn experiment_table(
     State(service): State<Service>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
     Params(query): Params<TableQuery>,
 ) -> ApiResult<Response> {
     let format = parse_format(

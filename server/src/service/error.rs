@@ -30,6 +30,19 @@ pub enum ServiceError {
     /// The client is over its request rate. REST 429 with Retry-After, gRPC RESOURCE_EXHAUSTED.
     #[error("too many requests from this client; retry in {retry_after_s} s")]
     RateLimited { retry_after_s: u64 },
+    /// The client has this many runs queued, its quota. REST 429 with Retry-After, gRPC
+    /// RESOURCE_EXHAUSTED.
+    #[error(
+        "this client has {queued} runs queued, its quota is {limit}; retry in {retry_after_s} s"
+    )]
+    ClientQuota {
+        queued: i64,
+        limit: usize,
+        retry_after_s: u64,
+    },
+    /// Too many heavy reads (traces) at once. REST 503 with Retry-After, gRPC UNAVAILABLE.
+    #[error("too many trace reads at once; retry in {retry_after_s} s")]
+    Busy { retry_after_s: u64 },
     /// Shutting down. REST 503, gRPC UNAVAILABLE.
     #[error("the server is shutting down")]
     Unavailable,
@@ -84,6 +97,8 @@ impl ServiceError {
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
             ServiceError::QueueFull { retry_after_s, .. }
+            | ServiceError::ClientQuota { retry_after_s, .. }
+            | ServiceError::Busy { retry_after_s }
             | ServiceError::RateLimited { retry_after_s } => Some(*retry_after_s),
             _ => None,
         }

@@ -3,14 +3,15 @@
 use rovlab_sim::experiment::metrics::Metrics;
 use rovlab_sim::experiment::table::{Units, comparison_table};
 
+use super::batch::{self, BatchLimits, BatchRun};
 use super::views::{Comparison, ExperimentRunView, ExperimentView, Page, SubmittedExperiment};
 use super::{
-    ExperimentRequest, MAX_COMPARED_RUNS, Service, ServiceError, not_empty, page_size, page_token,
-    parse_page_token, request,
+    ExperimentRequest, MAX_COMPARED_RUNS, Service, ServiceError, limits, not_empty, page_size,
+    page_token, parse_page_token, request,
 };
 use crate::clock::{new_id, rfc3339};
 use crate::domain::RunStatus;
-use crate::store::{ExperimentRecord, InsertOutcome, NewExperiment, NewRun};
+use crate::store::{BatchOptions, ExperimentRecord, InsertOutcome, NewExperiment, NewRun};
 
 #[derive(Debug, Clone, Default)]
 pub struct ComparisonRequest {
@@ -20,24 +21,47 @@ pub struct ComparisonRequest {
 }
 
 impl Service {
-    /// Queues a batch of runs in one transaction.
+    /// Queues a batch of runs in one transaction: the base scenario stored once, each run as its
+    /// changes to it. The request is expanded and checked on a blocking thread.
     pub async fn submit_experiment(
         &self,
         request: ExperimentRequest,
     ) -> Result<SubmittedExperiment, ServiceError> {
         self.check_accepting()?;
+        let config = &self.inner.config;
         let name = request.name.clone().unwrap_or_default();
         request::validate_name(&name, "name")?;
         request::validate_tags(&request.tags, "tags")?;
-        let runs = request::resolve_experiment(&request, self.inner.config.max_experiment_runs)?;
+        let key = not_empty(request.idempotency_key.clone());
+        if let Some(key) = &key {
+            request::validate_idempotency_key(key)?;
+        }
+        let request_json = serde_json::to_string(&request).unwrap_or_default();
+        let batch_limits = BatchLimits {
+            max_runs: config.max_experiment_runs,
+            max_trace_points: config.max_trace_points,
+            max_stored_bytes: config.max_request_stored_bytes,
+        };
+        let request_bytes = request_json.len();
+        let (request, batch) = limits::blocking(move || {
+            let batch = batch::expand(&request, request_bytes, batch_limits)?;
+            Ok((request, batch))
+        })
+        .await?;
         let experiment = NewExperiment {
             id: new_id("exp"),
             name: name.clone(),
             tags: request.tags.clone(),
-            request_json: serde_json::to_string(&request).unwrap_or_default(),
+            request_hash: key
+                .as_ref()
+                .map(|_| request::sha256_hex(request_json.as_bytes())),
+            request_json,
+            base_scenario_json: batch.base_scenario_json,
+            idempotency_key: key,
         };
-        let new_runs: Vec<NewRun> = runs
-            .iter()
+        let (new_runs, patches): (Vec<NewRun>, Vec<Option<String>>) = batch
+            .runs
+            .into_iter()
             .enumerate()
             .map(|(position, run)| {
                 let run_name = if name.is_empty() {
@@ -45,17 +69,37 @@ impl Service {
                 } else {
                     format!("{name}: {}", run.label)
                 };
-                self.new_run(run, Some(position as i64), run_name, request.tags.clone())
+                let patch = run.patch.clone();
+                (
+                    self.batch_run(run, position as i64, run_name, request.tags.clone()),
+                    patch,
+                )
             })
-            .collect();
+            .unzip();
+        let options = BatchOptions {
+            scenario_patches: &patches,
+            client: request.client.as_deref(),
+            max_queue: config.max_queue,
+            max_per_client: config.max_queued_runs_per_client,
+        };
         match self
             .inner
             .store
-            .insert_runs(Some(&experiment), &new_runs, self.inner.config.max_queue)
+            .insert_batch(Some(&experiment), &new_runs, options)
             .await?
         {
             InsertOutcome::QueueFull { queued } => Err(Self::queue_full(queued)),
-            _ => {
+            InsertOutcome::ClientQuota { queued } => Err(self.client_quota(queued)),
+            InsertOutcome::KeyReused => Err(ServiceError::Conflict {
+                field: "idempotency_key".into(),
+                rule: "was already used with a different request".into(),
+            }),
+            InsertOutcome::ReplayedExperiment { id, run_ids } => Ok(SubmittedExperiment {
+                id,
+                run_ids,
+                replayed: true,
+            }),
+            InsertOutcome::Inserted | InsertOutcome::Replayed { .. } => {
                 self.inner.telemetry.runs_submitted(new_runs.len());
                 for _ in &new_runs {
                     self.inner.work.notify_one();
@@ -63,8 +107,26 @@ impl Service {
                 Ok(SubmittedExperiment {
                     id: experiment.id,
                     run_ids: new_runs.into_iter().map(|run| run.id).collect(),
+                    replayed: false,
                 })
             }
+        }
+    }
+
+    fn batch_run(&self, run: BatchRun, position: i64, name: String, tags: Vec<String>) -> NewRun {
+        NewRun {
+            id: new_id("run"),
+            position: Some(position),
+            label: run.label,
+            name,
+            tags,
+            controller: run.controller,
+            scenario_json: run.scenario_json,
+            scenario_hash: run.scenario_hash,
+            code_version: self.inner.code_version.clone(),
+            duration_s: run.duration_s,
+            idempotency_key: None,
+            request_hash: None,
         }
     }
 

@@ -4,9 +4,11 @@
 //! [`request`], once. The service knows the workers only through the [`Registry`] of runs they
 //! are simulating and the [`Telemetry`] they record into.
 
+mod batch;
 mod error;
 pub mod events;
 mod experiments;
+mod limits;
 pub mod request;
 mod runs;
 mod traces;
@@ -24,8 +26,8 @@ pub use request::{ExperimentRequest, RunOverride, RunRequest, Sweep, SweepParame
 pub use runs::ListRuns;
 pub use traces::{DecodedSeries, TraceRequest, TraceShape};
 pub use views::{
-    Comparison, ExperimentRunView, ExperimentView, MetricsView, Page, RunView, SeriesData,
-    SeriesView, Submitted, SubmittedExperiment, TraceData,
+    Comparison, ExperimentRunView, ExperimentView, MetricsView, Page, RunSummary, RunView,
+    SeriesData, SeriesView, Submitted, SubmittedExperiment, TraceData,
 };
 
 use crate::config::Config;
@@ -64,6 +66,8 @@ struct Inner {
     closing: watch::Sender<bool>,
     telemetry: Arc<Telemetry>,
     code_version: String,
+    /// Permits of concurrent trace reads (`--max-concurrent-trace-reads`).
+    trace_reads: Arc<tokio::sync::Semaphore>,
 }
 
 fn page_token(seq: i64) -> String {
@@ -88,8 +92,8 @@ fn parse_page_token(token: Option<&str>) -> Result<Option<i64>, ServiceError> {
 
 fn page_size(size: Option<u32>) -> Result<u32, ServiceError> {
     match size {
-        None | Some(0) => Ok(DEFAULT_PAGE_SIZE),
-        Some(size) if size <= MAX_PAGE_SIZE => Ok(size),
+        None => Ok(DEFAULT_PAGE_SIZE),
+        Some(size) if (1..=MAX_PAGE_SIZE).contains(&size) => Ok(size),
         Some(_) => Err(ServiceError::invalid(
             "page_size",
             format!("must be 1 to {MAX_PAGE_SIZE}"),
@@ -106,7 +110,6 @@ impl Service {
         Service {
             inner: Arc::new(Inner {
                 store,
-                config,
                 events: EventBus::new(4096),
                 running: Arc::default(),
                 work: Arc::new(Notify::new()),
@@ -114,6 +117,10 @@ impl Service {
                 closing: watch::channel(false).0,
                 telemetry: Arc::default(),
                 code_version: code_version(),
+                trace_reads: Arc::new(tokio::sync::Semaphore::new(
+                    config.max_concurrent_trace_reads.max(1),
+                )),
+                config,
             }),
         }
     }

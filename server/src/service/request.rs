@@ -46,6 +46,9 @@ pub struct RunRequest {
     /// Resubmitting with the same key returns the same run (REST: the `Idempotency-Key` header).
     #[serde(skip)]
     pub idempotency_key: Option<String>,
+    /// Who submits it (set by the API from the token or address), for the per-client quota.
+    #[serde(skip)]
+    pub client: Option<String>,
 }
 
 /// A batch of runs: a preset suite, or a base scenario with per-run overrides or a grid sweep.
@@ -67,6 +70,13 @@ pub struct ExperimentRequest {
     pub name: Option<String>,
     #[serde(default)]
     pub tags: Vec<String>,
+    /// Resubmitting with the same key returns the same experiment (REST: the `Idempotency-Key`
+    /// header).
+    #[serde(skip)]
+    pub idempotency_key: Option<String>,
+    /// Who submits it (set by the API from the token or address), for the per-client quota.
+    #[serde(skip)]
+    pub client: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
@@ -271,6 +281,21 @@ pub fn resolve_experiment(
     request: &ExperimentRequest,
     max_runs: usize,
 ) -> Result<Vec<ResolvedRun>, ServiceError> {
+    let mut runs = Vec::new();
+    for_each_experiment_run(request, max_runs, &mut |run| {
+        runs.push(run);
+        Ok(())
+    })?;
+    Ok(runs)
+}
+
+/// Expands an experiment into its validated runs, in column order, handing each to `emit` as it
+/// is made, so a large batch need not hold every scenario at once.
+pub fn for_each_experiment_run(
+    request: &ExperimentRequest,
+    max_runs: usize,
+    emit: &mut dyn FnMut(ResolvedRun) -> Result<(), ServiceError>,
+) -> Result<(), ServiceError> {
     if request.runs.is_some() && request.sweep.is_some() {
         return Err(ServiceError::invalid(
             "sweep",
@@ -290,10 +315,10 @@ pub fn resolve_experiment(
         };
         let suite = presets::suite(preset, request.variant.as_deref())
             .map_err(|e| ServiceError::spec(e, ""))?;
-        return Ok(suite
-            .into_iter()
-            .map(|(label, scenario)| ResolvedRun::new(Some(label), scenario))
-            .collect());
+        for (label, scenario) in suite {
+            emit(ResolvedRun::new(Some(label), scenario))?;
+        }
+        return Ok(());
     }
     let base = base_scenario(
         request.base.as_ref(),
@@ -315,30 +340,28 @@ pub fn resolve_experiment(
                 format!("at most {max_runs} runs per experiment"),
             ));
         }
-        return runs
-            .iter()
-            .enumerate()
-            .map(|(i, run)| {
-                if let Some(label) = &run.label {
-                    validate_name(label, &format!("runs[{i}].label"))?;
-                }
-                let scenario = patched(&base, &run.overrides, &format!("runs[{i}].overrides"))?;
-                Ok(ResolvedRun::new(run.label.clone(), scenario))
-            })
-            .collect();
+        for (i, run) in runs.iter().enumerate() {
+            if let Some(label) = &run.label {
+                validate_name(label, &format!("runs[{i}].label"))?;
+            }
+            let scenario = patched(&base, &run.overrides, &format!("runs[{i}].overrides"))?;
+            emit(ResolvedRun::new(run.label.clone(), scenario))?;
+        }
+        return Ok(());
     }
     if let Some(sweep) = &request.sweep {
-        return resolve_sweep(&base, sweep, max_runs);
+        return resolve_sweep(&base, sweep, max_runs, emit);
     }
     let scenario = scenario_from_value(base).map_err(|e| ServiceError::spec(e, "base"))?;
-    Ok(vec![ResolvedRun::new(None, scenario)])
+    emit(ResolvedRun::new(None, scenario))
 }
 
 fn resolve_sweep(
     base: &Value,
     sweep: &Sweep,
     max_runs: usize,
-) -> Result<Vec<ResolvedRun>, ServiceError> {
+    emit: &mut dyn FnMut(ResolvedRun) -> Result<(), ServiceError>,
+) -> Result<(), ServiceError> {
     if sweep.parameters.is_empty() {
         return Err(ServiceError::invalid(
             "sweep.parameters",
@@ -390,7 +413,6 @@ fn resolve_sweep(
             ),
         ));
     }
-    let mut runs = Vec::with_capacity(combinations);
     for index in 0..combinations {
         let mut value = base.clone();
         let mut label = Vec::new();
@@ -407,9 +429,9 @@ fn resolve_sweep(
             let e = e.within("scenario");
             ServiceError::invalid(e.field, format!("{} (sweep point {label})", e.rule))
         })?;
-        runs.push(ResolvedRun::new(Some(label), scenario));
+        emit(ResolvedRun::new(Some(label), scenario))?;
     }
-    Ok(runs)
+    Ok(())
 }
 
 #[cfg(test)]

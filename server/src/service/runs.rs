@@ -7,13 +7,16 @@ use tokio::sync::{broadcast, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 
 use super::RunRequest;
-use super::views::{MetricsView, Page, RunView, Submitted};
+use super::views::{MetricsView, Page, RunSummary, RunView, Submitted};
 use super::{
-    RunEvent, Service, ServiceError, not_empty, page_size, page_token, parse_page_token, request,
+    RunEvent, Service, ServiceError, limits, not_empty, page_size, page_token, parse_page_token,
+    request,
 };
 use crate::clock::{new_id, rfc3339};
 use crate::domain::RunStatus;
-use crate::store::{CancelOutcome, InsertOutcome, NewRun, RunFilter, RunRecord, controller_key};
+use crate::store::{
+    BatchOptions, CancelOutcome, InsertOutcome, NewRun, RunFilter, RunRecord, controller_key,
+};
 
 #[derive(Debug, Clone, Default)]
 pub struct ListRuns {
@@ -56,10 +59,23 @@ impl Service {
         }
     }
 
-    /// Queues one run; durable before it returns.
+    /// Queues one run; durable before it returns. The scenario is resolved and checked on a
+    /// blocking thread.
     pub async fn submit_run(&self, request: RunRequest) -> Result<Submitted, ServiceError> {
         self.check_accepting()?;
-        let resolved = request::resolve_run(&request)?;
+        let config = &self.inner.config;
+        let max_points = config.max_trace_points;
+        let (request, resolved) = limits::blocking(move || {
+            let resolved = request::resolve_run(&request)?;
+            limits::check_trace_points(&resolved.scenario, max_points, "")?;
+            Ok((request, resolved))
+        })
+        .await?;
+        limits::check_stored_bytes(
+            resolved.scenario_json.len(),
+            config.max_request_stored_bytes,
+            "scenario",
+        )?;
         let name = request.name.clone().unwrap_or_default();
         request::validate_name(&name, "name")?;
         request::validate_tags(&request.tags, "tags")?;
@@ -74,10 +90,15 @@ impl Service {
         let outcome = self
             .inner
             .store
-            .insert_runs(
+            .insert_batch(
                 None,
                 std::slice::from_ref(&run),
-                self.inner.config.max_queue,
+                BatchOptions {
+                    scenario_patches: &[],
+                    client: request.client.as_deref(),
+                    max_queue: config.max_queue,
+                    max_per_client: config.max_queued_runs_per_client,
+                },
             )
             .await?;
         match outcome {
@@ -95,6 +116,10 @@ impl Service {
                 rule: "was already used with a different request".into(),
             }),
             InsertOutcome::QueueFull { queued } => Err(Self::queue_full(queued)),
+            InsertOutcome::ClientQuota { queued } => Err(self.client_quota(queued)),
+            InsertOutcome::ReplayedExperiment { .. } => Err(ServiceError::Internal(
+                "a lone run was answered as an experiment".into(),
+            )),
         }
     }
 
@@ -149,7 +174,8 @@ impl Service {
     }
 
     /// Runs newest first, filtered, with keyset pagination (stable under concurrent inserts).
-    pub async fn list_runs(&self, query: ListRuns) -> Result<Page<RunView>, ServiceError> {
+    /// Summaries only: a listing never reads or sends scenarios.
+    pub async fn list_runs(&self, query: ListRuns) -> Result<Page<RunSummary>, ServiceError> {
         let status = match not_empty(query.status) {
             None => None,
             Some(text) => Some(text.parse::<RunStatus>().map_err(|_| {
@@ -179,7 +205,10 @@ impl Service {
             None
         };
         Ok(Page {
-            items: runs.into_iter().map(|run| self.view(run)).collect(),
+            items: runs
+                .into_iter()
+                .map(|run| RunSummary::from(self.view(run)))
+                .collect(),
             next_page_token,
         })
     }

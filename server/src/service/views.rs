@@ -44,6 +44,65 @@ pub struct RunView {
     pub finished_at: Option<String>,
 }
 
+/// A run in a listing: a [`RunView`] without the scenario (which can be megabytes; read it from
+/// `GET /v1/runs/{id}`).
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct RunSummary {
+    pub id: String,
+    pub status: RunStatus,
+    /// How a done run ended; null otherwise.
+    pub outcome: Option<RunOutcome>,
+    pub name: String,
+    pub tags: Vec<String>,
+    /// Controller label as in Table 1.
+    pub controller: String,
+    /// Column label within its experiment (the controller label for a lone run).
+    pub label: String,
+    pub experiment_id: Option<String>,
+    /// SHA-256 of the scenario's canonical JSON.
+    pub scenario_hash: String,
+    pub code_version: String,
+    pub attempts: i64,
+    /// Simulated time over duration, 0 to 1.
+    pub progress: f64,
+    pub duration_s: f64,
+    /// Onset of instability (unstable runs) or where a cancelled or stopped run ended (s).
+    pub outcome_time_s: Option<f64>,
+    /// Wall-clock time the simulation took (s).
+    pub wall_time_s: Option<f64>,
+    /// Why a failed run failed.
+    pub error: Option<String>,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+}
+
+impl From<RunView> for RunSummary {
+    fn from(run: RunView) -> Self {
+        RunSummary {
+            id: run.id,
+            status: run.status,
+            outcome: run.outcome,
+            name: run.name,
+            tags: run.tags,
+            controller: run.controller,
+            label: run.label,
+            experiment_id: run.experiment_id,
+            scenario_hash: run.scenario_hash,
+            code_version: run.code_version,
+            attempts: run.attempts,
+            progress: run.progress,
+            duration_s: run.duration_s,
+            outcome_time_s: run.outcome_time_s,
+            wall_time_s: run.wall_time_s,
+            error: run.error,
+            created_at: run.created_at,
+            started_at: run.started_at,
+            finished_at: run.finished_at,
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct Page<T> {
     pub items: Vec<T>,
@@ -63,6 +122,9 @@ pub struct Submitted {
 pub struct SubmittedExperiment {
     pub id: String,
     pub run_ids: Vec<String>,
+    /// True when an earlier submission with the same idempotency key is returned.
+    #[serde(skip)]
+    pub replayed: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
