@@ -12,7 +12,8 @@ use crate::domain::{RunOutcome, RunStatus};
 use crate::pb;
 use crate::service::{
     Comparison, ComparisonRequest, ExperimentRequest, ExperimentView, ListRuns, RunEvent,
-    RunOverride, RunRequest, RunSummary, RunView, Service, ServiceError, Sweep, TraceRequest,
+    RunOverride, RunRequest, RunSummary, RunView, Service, ServiceError, Sweep, TraceBlocks,
+    TraceRequest,
 };
 
 /// Trace chunks stay under 1 MB: samples per chunk across its channels (9 bytes each on the wire).
@@ -334,17 +335,23 @@ impl pb::experiments_server::Experiments for GrpcApi {
         request: Request<pb::GetTraceRequest>,
     ) -> Result<Response<Self::GetTraceStream>, Status> {
         let message = request.into_inner();
+        let trace_request = TraceRequest {
+            channels: message.channels,
+            from_s: message.from_s,
+            to_s: message.to_s,
+            max_points: message.max_points,
+        };
+        if let Some(blocks) = self
+            .service
+            .trace_blocks(&message.id, &trace_request)
+            .await
+            .map_err(to_status)?
+        {
+            return Ok(Response::new(stream_trace(blocks)));
+        }
         let trace = self
             .service
-            .trace(
-                &message.id,
-                TraceRequest {
-                    channels: message.channels,
-                    from_s: message.from_s,
-                    to_s: message.to_s,
-                    max_points: message.max_points,
-                },
-            )
+            .trace(&message.id, trace_request)
             .await
             .map_err(to_status)?;
         let rows = trace.channels.first().map_or(0, |(_, v)| v.len());
@@ -508,6 +515,45 @@ impl pb::experiments_server::Experiments for GrpcApi {
             next_page_token: page.next_page_token.unwrap_or_default(),
         }))
     }
+}
+
+/// A full-resolution trace as chunks of under 1 MB, each read and decoded when the one before
+/// has been taken by the client (a channel of one chunk), so memory stays bounded.
+fn stream_trace(blocks: TraceBlocks) -> GrpcStream<pb::TraceChunk> {
+    let (sender, receiver) = tokio::sync::mpsc::channel(1);
+    tokio::spawn(async move {
+        let plan = &blocks.plan;
+        let names = plan.names();
+        let all: Vec<usize> = (0..names.len()).collect();
+        let rows_per_chunk = (TRACE_CHUNK_SAMPLES / names.len().max(1)).max(1);
+        let mut offset = plan.start;
+        loop {
+            let end = (offset + rows_per_chunk).min(plan.end);
+            let chunk = blocks
+                .rows(&all, offset, end)
+                .await
+                .map(|channels| pb::TraceChunk {
+                    offset: (offset - plan.start) as u64,
+                    channels: names
+                        .iter()
+                        .zip(channels)
+                        .map(|(name, values)| pb::TraceChannel {
+                            name: name.clone(),
+                            values,
+                        })
+                        .collect(),
+                });
+            let failed = chunk.is_err();
+            if sender.send(chunk.map_err(to_status)).await.is_err() || failed {
+                return;
+            }
+            offset = end;
+            if offset >= plan.end {
+                return;
+            }
+        }
+    });
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(receiver))
 }
 
 fn path_suffix<E>(error: &serde_path_to_error::Error<E>) -> String {

@@ -8,6 +8,7 @@ pub mod figures;
 pub mod grpc;
 pub mod rate_limit;
 pub mod rest;
+pub mod trace_body;
 
 use std::convert::Infallible;
 

@@ -519,6 +519,16 @@ fn trace_csv(data: &TraceData) -> String {
     out
 }
 
+/// The buffered body of a trace, as the downsampled path sends it: what the streamed body of a
+/// full-resolution trace equals byte for byte.
+pub fn buffered_trace_body(data: TraceData, csv: bool) -> Vec<u8> {
+    if csv {
+        trace_csv(&data).into_bytes()
+    } else {
+        serde_json::to_vec(&TraceJson::from(data)).unwrap_or_default()
+    }
+}
+
 /// The stored trace: full resolution by default, a time window, min/max downsampling.
 #[utoipa::path(
     get, path = "/v1/runs/{id}/trace", params(("id" = String, Path), TraceQuery),
@@ -541,6 +551,20 @@ async fn run_trace(
         )?
         .unwrap_or(0),
     };
+    if let Some(blocks) = service.trace_blocks(&id, &request).await? {
+        let (content_type, body) = match format {
+            Format::Csv => (
+                "text/csv; charset=utf-8",
+                super::trace_body::csv_body(blocks),
+            ),
+            _ => ("application/json", super::trace_body::json_body(blocks)),
+        };
+        return Ok((
+            [(header::CONTENT_TYPE, HeaderValue::from_static(content_type))],
+            body,
+        )
+            .into_response());
+    }
     let data = service.trace(&id, request).await?;
     Ok(match format {
         Format::Csv => text_response("text/csv; charset=utf-8", trace_csv(&data)),

@@ -11,6 +11,7 @@ mod experiments;
 mod limits;
 pub mod request;
 mod runs;
+mod trace_reader;
 mod traces;
 pub mod views;
 
@@ -24,6 +25,7 @@ pub use events::{EventBus, RunEvent};
 pub use experiments::ComparisonRequest;
 pub use request::{ExperimentRequest, RunOverride, RunRequest, Sweep, SweepParameter};
 pub use runs::ListRuns;
+pub use trace_reader::{TraceBlocks, TracePlan};
 pub use traces::{DecodedSeries, TraceRequest, TraceShape};
 pub use views::{
     Comparison, ExperimentRunView, ExperimentView, MetricsView, Page, RunSummary, RunView,

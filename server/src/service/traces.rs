@@ -1,12 +1,8 @@
 //! Traces: a stored trace or a window of it (derived channels rebuilt, optionally downsampled),
 //! and the controller series a run reported.
 
-use rovlab_sim::experiment::trace::{Trace, derivation_sources, derive_channels};
-use rovlab_sim::parse_scenario;
-
 use super::views::{SeriesData, SeriesView, TraceData};
 use super::{Service, ServiceError};
-use crate::store::TraceInfo;
 use crate::trace_codec::decode_chunk;
 
 #[derive(Debug, Clone, Default)]
@@ -20,9 +16,26 @@ pub struct TraceRequest {
 }
 
 /// Rows `[start, end)` of a trace whose time `t` lies in `[from_s, to_s]` (`t` is ascending).
+#[cfg(test)]
 pub fn time_window(t: &[f64], from_s: Option<f64>, to_s: Option<f64>) -> (usize, usize) {
-    let start = from_s.map_or(0, |from| t.partition_point(|&time| time < from));
-    let end = to_s.map_or(t.len(), |to| t.partition_point(|&time| time <= to));
+    time_window_within(t, from_s, to_s, 0.0)
+}
+
+/// [`time_window`] with a tolerance: a sample counts as inside when it is within `tolerance_s`
+/// of the window. Stored times are k·step in floating point (3505 × 0.01 is 35.050000000000004),
+/// so with half a step as the tolerance `to = 35.05` includes that sample, as documented.
+pub fn time_window_within(
+    t: &[f64],
+    from_s: Option<f64>,
+    to_s: Option<f64>,
+    tolerance_s: f64,
+) -> (usize, usize) {
+    let start = from_s.map_or(0, |from| {
+        t.partition_point(|&time| time < from - tolerance_s)
+    });
+    let end = to_s.map_or(t.len(), |to| {
+        t.partition_point(|&time| time <= to + tolerance_s)
+    });
     (start, end.max(start))
 }
 
@@ -84,68 +97,23 @@ pub struct DecodedSeries {
 }
 
 impl Service {
-    /// The stored trace, or part of it.
+    /// The stored trace, or part of it, decoded on blocking threads while holding one of the
+    /// trace-read permits.
     pub async fn trace(&self, id: &str, request: TraceRequest) -> Result<TraceData, ServiceError> {
-        let run = self.record(id).await?;
-        let Some(info) = self.inner.store.trace_info(id).await? else {
-            return Err(ServiceError::Conflict {
-                field: "id".into(),
-                rule: format!("the run is {} and has no trace", run.status.as_str()),
-            });
-        };
-        for (field, value) in [("from", request.from_s), ("to", request.to_s)] {
-            if value.is_some_and(|v| !v.is_finite()) {
-                return Err(ServiceError::invalid(
-                    field,
-                    "must be a finite number of seconds",
-                ));
-            }
-        }
-        if let (Some(from), Some(to)) = (request.from_s, request.to_s)
-            && from > to
-        {
-            return Err(ServiceError::invalid("from", "must not be after to"));
-        }
-        if request.max_points == 1 {
-            return Err(ServiceError::invalid(
-                "max_points",
-                "must be 0 (full resolution) or at least 2",
-            ));
-        }
-        let mut selected = Vec::new();
-        if request.channels.is_empty() {
-            selected.extend(0..info.columns.len());
-        } else {
-            for (i, name) in request.channels.iter().enumerate() {
-                let index = info.columns.iter().position(|c| c == name).ok_or_else(|| {
-                    ServiceError::invalid(
-                        if request.channels.len() == 1 {
-                            "channels".to_string()
-                        } else {
-                            format!("channels[{i}]")
-                        },
-                        format!(
-                            "unknown channel {name:?}; known: {}",
-                            info.columns.join(", ")
-                        ),
-                    )
-                })?;
-                selected.push(index);
-            }
-        }
-        let (start, end) = if request.from_s.is_some() || request.to_s.is_some() {
-            let t = self.channel_rows(id, 0, 0, info.row_count).await?;
-            time_window(&t, request.from_s, request.to_s)
-        } else {
-            (0, info.row_count)
-        };
-        let mut channels = self
-            .selected_rows(id, &run.scenario_json, &info, &selected, start, end)
-            .await?;
+        let _permit = self.trace_read_permit()?;
+        let plan = self.trace_plan(id, &request).await?;
+        let (start, end) = (plan.start, plan.end);
+        let run = plan.run.clone();
+        let info = plan.info.clone();
+        let selected = plan.selected.clone();
+        let all: Vec<usize> = (0..selected.len()).collect();
+        let mut channels = self.plan_rows(&plan, &all, start, end).await?;
         let max_points = request.max_points as usize;
         let downsampled = max_points >= 2 && end - start > max_points;
         if downsampled {
-            channels = min_max_downsample(&channels, max_points);
+            channels =
+                super::limits::blocking(move || Ok(min_max_downsample(&channels, max_points)))
+                    .await?;
         }
         Ok(TraceData {
             run_id: run.id,
@@ -219,100 +187,6 @@ impl Service {
                 columns: info.columns,
                 rows: info.row_count,
             }))
-    }
-
-    /// Rows `[start, end)` of the channels `selected` (indices into `info.columns`). A derived
-    /// channel (one without chunks) is rebuilt from its sources over those rows, with the run's
-    /// scenario, exactly as the simulation computed it.
-    async fn selected_rows(
-        &self,
-        id: &str,
-        scenario_json: &str,
-        info: &TraceInfo,
-        selected: &[usize],
-        start: usize,
-        end: usize,
-    ) -> Result<Vec<Vec<f64>>, ServiceError> {
-        let is_derived = |index: usize| info.derived.contains(&info.columns[index]);
-        if !selected.iter().any(|&index| is_derived(index)) {
-            let mut channels = Vec::with_capacity(selected.len());
-            for &index in selected {
-                channels.push(self.channel_rows(id, index, start, end).await?);
-            }
-            return Ok(channels);
-        }
-        // `derive_channels` rebuilds every channel missing from the trace it is given, so it is
-        // given the sources of all of them along with the stored channels asked for.
-        let mut stored: Vec<usize> = selected
-            .iter()
-            .copied()
-            .filter(|&index| !is_derived(index))
-            .collect();
-        for name in &info.derived {
-            for source in derivation_sources(name) {
-                let index = info
-                    .columns
-                    .iter()
-                    .position(|c| *c == source)
-                    .filter(|&index| !is_derived(index))
-                    .ok_or_else(|| {
-                        ServiceError::Internal(format!(
-                            "trace of {id}: {name} is derived from {source}, which is not stored"
-                        ))
-                    })?;
-                if !stored.contains(&index) {
-                    stored.push(index);
-                }
-            }
-        }
-        let mut trace = Trace::default();
-        for index in stored {
-            trace.columns.push(info.columns[index].clone());
-            trace
-                .data
-                .push(self.channel_rows(id, index, start, end).await?);
-        }
-        let scenario = parse_scenario(scenario_json).map_err(|error| {
-            ServiceError::Internal(format!("the stored scenario of {id} is invalid: {error}"))
-        })?;
-        derive_channels(&scenario, &mut trace)
-            .map_err(|error| ServiceError::Internal(format!("trace of {id}: {error}")))?;
-        selected
-            .iter()
-            .map(|&index| {
-                let name = &info.columns[index];
-                trace
-                    .column(name)
-                    .map(<[f64]>::to_vec)
-                    .ok_or_else(|| ServiceError::Internal(format!("trace of {id}: no {name}")))
-            })
-            .collect()
-    }
-
-    /// Rows `[start, end)` of one channel, decoded from the chunks that hold them.
-    async fn channel_rows(
-        &self,
-        id: &str,
-        channel: usize,
-        start: usize,
-        end: usize,
-    ) -> Result<Vec<f64>, ServiceError> {
-        let mut values = Vec::with_capacity(end - start);
-        if start >= end {
-            return Ok(values);
-        }
-        for chunk in self
-            .inner
-            .store
-            .trace_chunks(id, channel, start, end)
-            .await?
-        {
-            let decoded = decode_chunk(&chunk.data, chunk.rows)?;
-            let from = start.saturating_sub(chunk.first_row);
-            let to = (end - chunk.first_row).min(chunk.rows);
-            values.extend_from_slice(&decoded[from..to]);
-        }
-        Ok(values)
     }
 }
 

@@ -8,6 +8,7 @@ mod grpc;
 mod health;
 mod helpers;
 mod hostile;
+mod reads;
 mod runs;
 mod series;
 mod validation;
