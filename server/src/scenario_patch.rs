@@ -84,8 +84,10 @@ mod tests {
 
     #[test]
     fn a_changed_leaf_is_one_replacement_and_rebuilds_the_target() {
-        let base = json!({"controller": {"kp": [1.0, 2.0]}, "name/x": "a", "r": [0.0; 4]});
-        let target = json!({"controller": {"kp": [3.0, 2.0]}, "name/x": "b", "r": [0.0; 4]});
+        let base =
+            json!({"controller": {"kp": [1.0, 2.0]}, "name/x": "a", "r": [0.0, 0.0, 0.0, 0.0]});
+        let target =
+            json!({"controller": {"kp": [3.0, 2.0]}, "name/x": "b", "r": [0.0, 0.0, 0.0, 0.0]});
         let replacements = diff(&base, &target);
         assert_eq!(
             replacements,

@@ -118,9 +118,12 @@ impl utoipa::Modify for CommonResponses {
             ("403", "The API token is not one of this server's"),
             (
                 "429",
-                "The client is over its rate limit, or the queue is full; see Retry-After",
+                "The client is over its rate limit or its quota of queued runs, or the queue is full; see Retry-After",
             ),
-            ("503", "The server is shutting down"),
+            (
+                "503",
+                "The server is shutting down, or (trace reads) every read permit is taken; see Retry-After",
+            ),
         ];
         for item in openapi.paths.paths.values_mut() {
             for operation in [

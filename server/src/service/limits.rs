@@ -99,9 +99,45 @@ mod tests {
         assert_eq!(trace_points(&scenario), (7000 + 2) * channels);
         scenario.simulation.trace_decimation = 10;
         assert_eq!(trace_points(&scenario), (700 + 2) * channels);
+        scenario.simulation.trace_decimation = 1;
         scenario.simulation.step_s = 1e-5;
         scenario.simulation.duration_s = 20.0;
         let error = check_trace_points(&scenario, 10_000_000, "").unwrap_err();
         assert_eq!(error.field(), Some("scenario.simulation.trace_decimation"));
+    }
+
+    #[tokio::test]
+    async fn a_trace_read_beyond_the_permits_is_refused_at_once_with_retry_after() {
+        let dir = tempfile::tempdir().unwrap();
+        let database = dir.path().join("rovlab.db");
+        let store = crate::store::Store::open(&database, 1).await.unwrap();
+        let mut config = crate::config::Config::with_database(&database);
+        config.max_concurrent_trace_reads = 1;
+        let service = Service::new(store, config);
+        let held = service.trace_read_permit().unwrap();
+        for error in [
+            service
+                .trace("run_x", Default::default())
+                .await
+                .unwrap_err(),
+            service
+                .trace_blocks("run_x", &Default::default())
+                .await
+                .err()
+                .unwrap(),
+        ] {
+            assert_eq!(error, ServiceError::Busy { retry_after_s: 1 });
+            let response =
+                axum::response::IntoResponse::into_response(crate::api::error::ApiError(error));
+            assert_eq!(response.status(), 503);
+            assert_eq!(response.headers()["retry-after"], "1");
+        }
+        drop(held);
+        // With the permit back, the read goes on (to the missing run).
+        let error = service
+            .trace("run_x", Default::default())
+            .await
+            .unwrap_err();
+        assert!(matches!(error, ServiceError::NotFound { .. }), "{error:?}");
     }
 }

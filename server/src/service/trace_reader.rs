@@ -18,8 +18,9 @@ use super::{Service, ServiceError, TraceRequest, traces::time_window_within};
 use crate::store::{ChunkRow, RunRecord, TraceInfo};
 use crate::trace_codec::decode_chunk;
 
-/// Values decoded per block of a streamed trace (over its channels): about 2 MB of samples.
-const BLOCK_VALUES: usize = 1 << 18;
+/// Values decoded per block of a streamed trace (over its channels): about 0.5 MB of samples
+/// (a block is at least one stored chunk, 8192 rows).
+const BLOCK_VALUES: usize = 1 << 16;
 
 /// A trace request checked against the stored trace.
 #[derive(Clone)]
@@ -247,6 +248,17 @@ impl Service {
         }
         let names: Vec<String> = plan.info.columns.clone();
         let derived = columns.iter().any(|&index| plan.is_derived(index));
+        let not_asked: Vec<String> = plan
+            .info
+            .derived
+            .iter()
+            .filter(|name| {
+                !columns
+                    .iter()
+                    .any(|&index| plan.info.columns[index] == **name)
+            })
+            .cloned()
+            .collect();
         let scenario = plan.scenario.clone();
         let columns = columns.to_vec();
         blocking(move || {
@@ -261,6 +273,12 @@ impl Service {
             for (&index, values) in stored.iter().zip(decoded) {
                 trace.columns.push(names[index].clone());
                 trace.data.push(values);
+            }
+            // `derive_channels` rebuilds the derived channels missing from the trace: the ones
+            // not asked for are marked present (empty), so only those asked for are computed.
+            for name in &not_asked {
+                trace.columns.push(name.clone());
+                trace.data.push(Vec::new());
             }
             let scenario = scenario.ok_or_else(|| {
                 ServiceError::Internal(format!("trace of {id}: no scenario to derive with"))
@@ -283,8 +301,7 @@ impl Service {
 }
 
 /// The stored channels to read for `columns`: those asked for when none is derived (in order);
-/// otherwise the stored ones asked for and the sources of every derived channel, because
-/// `derive_channels` rebuilds every channel missing from the trace it is given.
+/// otherwise the stored ones asked for and the sources of the derived ones asked for.
 fn stored_sources(plan: &TracePlan, columns: &[usize]) -> Result<Vec<usize>, ServiceError> {
     if !columns.iter().any(|&index| plan.is_derived(index)) {
         return Ok(columns.to_vec());
@@ -295,7 +312,11 @@ fn stored_sources(plan: &TracePlan, columns: &[usize]) -> Result<Vec<usize>, Ser
         .copied()
         .filter(|&index| !plan.is_derived(index))
         .collect();
-    for name in &info.derived {
+    let asked_derived = columns
+        .iter()
+        .filter(|&&index| plan.is_derived(index))
+        .map(|&index| &info.columns[index]);
+    for name in asked_derived {
         for source in derivation_sources(name) {
             let index = info
                 .columns

@@ -165,15 +165,18 @@ impl Service {
     /// The controller series a run reported, by name, decoded as stored (NaN kept).
     pub async fn decoded_series(&self, id: &str) -> Result<Vec<DecodedSeries>, ServiceError> {
         let rows = self.inner.store.series(id).await?;
-        let mut series = Vec::with_capacity(rows.len());
-        for row in rows {
-            series.push(DecodedSeries {
-                time_s: decode_chunk(&row.time, row.points)?,
-                values: decode_chunk(&row.value, row.points)?,
-                name: row.name,
-            });
-        }
-        Ok(series)
+        super::limits::blocking(move || {
+            let mut series = Vec::with_capacity(rows.len());
+            for row in rows {
+                series.push(DecodedSeries {
+                    time_s: decode_chunk(&row.time, row.points)?,
+                    values: decode_chunk(&row.value, row.points)?,
+                    name: row.name,
+                });
+            }
+            Ok(series)
+        })
+        .await
     }
 
     /// The channels and length of a run's stored trace; `None` while it has none.
