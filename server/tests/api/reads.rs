@@ -398,3 +398,28 @@ async fn idempotency_key_is_honoured_on_experiments_with_one_name_in_errors() {
     assert_problem(run, 422, "idempotency_key").await;
     app.stop().await;
 }
+
+#[tokio::test]
+async fn grpc_honours_the_idempotency_key_of_an_experiment_and_pages_of_zero_mean_the_default() {
+    let app = spawn_app().await;
+    let mut grpc = app.grpc().await;
+    let request = pb::SubmitExperimentRequest {
+        preset: "paper".into(),
+        idempotency_key: "grpc-suite".into(),
+        ..Default::default()
+    };
+    let first = grpc
+        .submit_experiment(request.clone())
+        .await
+        .unwrap()
+        .into_inner();
+    let second = grpc.submit_experiment(request).await.unwrap().into_inner();
+    assert_eq!(first, second);
+    let listed = grpc
+        .list_experiments(pb::ListExperimentsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(listed.experiments.len(), 1);
+    app.stop().await;
+}
