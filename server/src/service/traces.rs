@@ -21,7 +21,7 @@ pub fn time_window(t: &[f64], from_s: Option<f64>, to_s: Option<f64>) -> (usize,
     time_window_within(t, from_s, to_s, 0.0)
 }
 
-/// [`time_window`] with a tolerance: a sample counts as inside when it is within `tolerance_s`
+/// `time_window` with a tolerance: a sample counts as inside when it is within `tolerance_s`
 /// of the window. Stored times are k·step in floating point (3505 × 0.01 is 35.050000000000004),
 /// so with half a step as the tolerance `to = 35.05` includes that sample, as documented.
 pub fn time_window_within(
