@@ -25,6 +25,7 @@ mod downsample;
 mod draw;
 mod error;
 mod figure;
+mod marks;
 mod options;
 mod palette;
 mod panels;
@@ -33,6 +34,7 @@ mod series;
 pub use downsample::downsample_min_max;
 pub use error::PlotError;
 pub use figure::{Figure, UnknownFigure};
+pub use marks::{ScenarioMarks, cubic_extremes, scenario_marks};
 pub use options::{FigureOptions, ThrustLimits};
 pub use series::{NamedSeries, RunSeries, SeriesKind, TIME_COLUMN};
 

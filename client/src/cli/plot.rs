@@ -109,13 +109,18 @@ async fn render_locally(
             arguments_id(target)
         );
     }
-    let scenario = scenarios.iter().flatten().next();
+    let marks = scenarios
+        .iter()
+        .flatten()
+        .next()
+        .map(rovlab_plots::scenario_marks)
+        .unwrap_or_default();
     let options = FigureOptions {
         width_px,
-        pickup_time_s: scenario
-            .and_then(figure::pickup_time_s)
+        pickup_time_s: marks
+            .pickup_time_s
             .or_else(|| rovlab_plots::pickup_time_s(&series[0])),
-        thrust_limits: scenario.map(figure::thrust_limits).unwrap_or_default(),
+        thrust_limits: marks.thrust_limits,
         ..FigureOptions::default()
     };
     Ok(rovlab_plots::render(which, &series, &options)?)

@@ -4,10 +4,9 @@
 //!
 //! `GET /v1/runs/{id}/figures/{name}.svg`, `GET /v1/experiments/{id}/figures/{name}.svg` and
 //! `GET /v1/compare/figures/{name}.svg?runs=ID,ID`, with `name` one of `displacement`, `error`,
-//! `thrust`, `solver`, `identification` and an optional `width` in pixels. The pickup time comes
-//! from the run's resolved scenario (`payload_events`), the saturation limits from its
-//! `vehicle.thrusters`: the forward cubic `thrust_fit` at ±`voltage_limit_v`, which bounds the
-//! applied thrust the trace records.
+//! `thrust`, `solver`, `identification` and an optional `width` in pixels. The pickup time and
+//! the saturation limits come from the run's resolved scenario, read by
+//! [`rovlab_plots::scenario_marks`] (as the client reads them).
 //!
 //! Drawing is CPU work, so it runs on a blocking thread. Errors are problem+json like the rest of
 //! the REST API.
@@ -24,9 +23,6 @@ use serde::Deserialize;
 use rovlab_plots::{
     Figure, FigureOptions, NamedSeries, PlotError, RunSeries, SeriesKind, TIME_COLUMN, ThrustLimits,
 };
-use rovlab_sim::Scenario;
-use rovlab_sim::experiment::scenario::PayloadAction;
-use rovlab_sim::plant::thrusters::cubic;
 
 use super::error::ApiError;
 use super::rest::Params;
@@ -354,36 +350,6 @@ fn series_kind(name: &str) -> Option<(SeriesKind, String, &'static str, f64)> {
     None
 }
 
-/// The pickup time and thrust limits of a resolved scenario, when it still parses.
-fn scenario_marks(scenario: &serde_json::Value) -> (Option<f64>, Vec<ThrustLimits>) {
-    let Ok(scenario) = Scenario::deserialize(scenario) else {
-        return (None, Vec::new());
-    };
-    let duration_s = scenario.duration_s();
-    let pickup = scenario
-        .payload_events
-        .iter()
-        .find(|event| event.action == PayloadAction::Pickup)
-        .map(|event| event.time_s)
-        .filter(|time| time.is_finite() && *time <= duration_s);
-    let thrusters = &scenario.vehicle.thrusters;
-    let voltage = thrusters.voltage_limit_v;
-    let limits: Vec<ThrustLimits> = thrusters
-        .thrust_fit
-        .iter()
-        .map(|fit| ThrustLimits {
-            min_newtons: cubic(fit, -voltage),
-            max_newtons: cubic(fit, voltage),
-        })
-        .collect();
-    let valid = limits.iter().all(|limits| {
-        limits.min_newtons.is_finite()
-            && limits.max_newtons.is_finite()
-            && limits.min_newtons < limits.max_newtons
-    });
-    (pickup, if valid { limits } else { Vec::new() })
-}
-
 impl FigureState {
     /// Reads what `figure` needs of `run` from the store.
     async fn load(
@@ -392,7 +358,7 @@ impl FigureState {
         run: RunView,
         label: String,
     ) -> Result<LoadedRun, ServiceError> {
-        let (pickup_time_s, thrust_limits) = scenario_marks(&run.scenario);
+        let marks = rovlab_plots::scenario_marks(&run.scenario);
         let Some(shape) = self.service.trace_shape(&run.id).await? else {
             return Err(ServiceError::Conflict {
                 field: "id".into(),
@@ -451,11 +417,13 @@ impl FigureState {
                 series.columns = data.channels;
             }
         }
-        let pickup_time_s = pickup_time_s.or_else(|| rovlab_plots::pickup_time_s(&series));
+        let pickup_time_s = marks
+            .pickup_time_s
+            .or_else(|| rovlab_plots::pickup_time_s(&series));
         Ok(LoadedRun {
             series,
             pickup_time_s,
-            thrust_limits,
+            thrust_limits: marks.thrust_limits,
         })
     }
 }
@@ -514,7 +482,8 @@ mod tests {
         let scenario = rovlab_sim::experiment::presets::preset("paper", Some("pid"), None)
             .expect("the paper preset")
             .to_value();
-        let (pickup, limits) = scenario_marks(&scenario);
+        let marks = rovlab_plots::scenario_marks(&scenario);
+        let (pickup, limits) = (marks.pickup_time_s, marks.thrust_limits);
         assert_eq!(pickup, Some(35.0));
         assert_eq!(limits.len(), 4);
         // f(±5 V) with the cubics of eq. (38i): thrusters 1-2 [0.6738, 0.7566, -0.3969, -1.2410],
@@ -533,8 +502,8 @@ mod tests {
 
     #[test]
     fn a_scenario_that_no_longer_parses_draws_no_marks() {
-        let (pickup, limits) = scenario_marks(&serde_json::json!({"vehicle": 1}));
-        assert_eq!((pickup, limits.len()), (None, 0));
+        let marks = rovlab_plots::scenario_marks(&serde_json::json!({"vehicle": 1}));
+        assert_eq!((marks.pickup_time_s, marks.thrust_limits.len()), (None, 0));
     }
 
     #[test]
