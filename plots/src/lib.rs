@@ -31,7 +31,7 @@ mod palette;
 mod panels;
 mod series;
 
-pub use downsample::downsample_min_max;
+pub use downsample::{downsample_min_max, downsample_rows};
 pub use error::PlotError;
 pub use figure::{Figure, UnknownFigure};
 pub use marks::{ScenarioMarks, cubic_extremes, scenario_marks};

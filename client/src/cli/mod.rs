@@ -152,7 +152,7 @@ pub struct TraceArgs {
     /// To this simulated time (s).
     #[arg(long)]
     pub to: Option<f64>,
-    /// Min/max downsampling to about this many points (full resolution by default).
+    /// At most this many stored rows, min/max of every channel kept (full resolution by default).
     #[arg(long)]
     pub max_points: Option<u32>,
     /// CSV with a header row instead of JSON.

@@ -26,45 +26,15 @@ pub fn time_window(t: &[f64], from_s: Option<f64>, to_s: Option<f64>) -> (usize,
     (start, end.max(start))
 }
 
-/// Min/max downsampling to at most `max_points` rows (`max_points` ≥ 2).
-///
-/// The rows are split into `max_points / 2` buckets of equal length; each bucket becomes two rows:
-/// in every channel, the bucket's minimum and maximum, in the order they occur. Peaks therefore
-/// survive any reduction (unlike decimation). All channels use the same buckets, so row `k` of
-/// every channel comes from the same stretch of time; `t` (ascending) yields each bucket's first
-/// and last time.
-fn min_max_downsample(channels: &[Vec<f64>], max_points: usize) -> Vec<Vec<f64>> {
-    let rows = channels.first().map_or(0, Vec::len);
-    if max_points < 2 || rows <= max_points {
-        return channels.to_vec();
-    }
-    let buckets = max_points / 2;
-    let bucket_rows = rows.div_ceil(buckets);
+/// The channels cut to at most `max_points` of their rows, each kept row whole (a stored sample
+/// of every channel): per bucket, the rows of each channel's minimum and maximum, plus its first
+/// and last ([`rovlab_plots::downsample_rows`], the rule the figures draw with too).
+fn downsample(channels: &[Vec<f64>], max_points: usize) -> Vec<Vec<f64>> {
+    let columns: Vec<&[f64]> = channels.iter().map(Vec::as_slice).collect();
+    let rows = rovlab_plots::downsample_rows(&columns, max_points);
     channels
         .iter()
-        .map(|values| {
-            let mut out = Vec::with_capacity(2 * buckets);
-            for bucket in values.chunks(bucket_rows) {
-                let (mut low, mut high) = (0, 0);
-                for (i, value) in bucket.iter().enumerate() {
-                    // NaN never wins a comparison, so a NaN sample is kept only if the bucket is all NaN.
-                    if value < &bucket[low] || bucket[low].is_nan() {
-                        low = i;
-                    }
-                    if value > &bucket[high] || bucket[high].is_nan() {
-                        high = i;
-                    }
-                }
-                let (first, second) = if low <= high {
-                    (low, high)
-                } else {
-                    (high, low)
-                };
-                out.push(bucket[first]);
-                out.push(bucket[second]);
-            }
-            out
-        })
+        .map(|values| rows.iter().map(|&row| values[row]).collect())
         .collect()
 }
 
@@ -145,7 +115,7 @@ impl Service {
         let max_points = request.max_points as usize;
         let downsampled = max_points >= 2 && end - start > max_points;
         if downsampled {
-            channels = min_max_downsample(&channels, max_points);
+            channels = downsample(&channels, max_points);
         }
         Ok(TraceData {
             run_id: run.id,
@@ -335,7 +305,7 @@ mod tests {
         let mut x: Vec<f64> = t.iter().map(|t| t.sin()).collect();
         x[1234] = 50.0;
         x[4321] = -50.0;
-        let out = min_max_downsample(&[t.clone(), x], 500);
+        let out = downsample(&[t.clone(), x.clone()], 500);
         assert!(out[0].len() <= 500 && out[0].len() == out[1].len());
         assert!(out[1].contains(&50.0) && out[1].contains(&-50.0));
         assert_eq!(out[0][0], 0.0);
@@ -344,11 +314,19 @@ mod tests {
             out[0].windows(2).all(|w| w[0] <= w[1]),
             "time stays ascending"
         );
+        for (time, value) in out[0].iter().zip(&out[1]) {
+            let row = (time / 0.01).round() as usize;
+            assert_eq!(
+                x[row].to_bits(),
+                value.to_bits(),
+                "a stored row at t = {time}"
+            );
+        }
     }
 
     #[test]
     fn a_short_trace_is_served_whole() {
         let channels = vec![vec![1.0, 2.0, 3.0]];
-        assert_eq!(min_max_downsample(&channels, 10), channels);
+        assert_eq!(downsample(&channels, 10), channels);
     }
 }

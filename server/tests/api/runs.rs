@@ -609,3 +609,60 @@ async fn a_full_queue_answers_429_with_retry_after() {
         .unwrap();
     app.stop().await;
 }
+
+/// Issue 10 item 1: a downsampled trace is made of stored rows (a time with its own values),
+/// close to `max_points` of them and never more, the first and last row kept.
+#[tokio::test]
+async fn a_downsampled_trace_is_made_of_stored_rows_close_to_max_points() {
+    let app = spawn_app().await;
+    let id = app.submit(&paper_pid()).await;
+    app.wait_until_ended(&id).await;
+    let scenario = rovlab_sim::experiment::presets::preset("paper", Some("pid"), None).unwrap();
+    let result = rovlab_sim::run(&scenario).unwrap();
+    let (t, z) = (
+        result.trace.column("t").unwrap(),
+        result.trace.column("z").unwrap(),
+    );
+    let stored: std::collections::HashSet<(u64, u64)> = t
+        .iter()
+        .zip(z)
+        .map(|(t, z)| (t.to_bits(), z.to_bits()))
+        .collect();
+    for max_points in [5usize, 500, 1000, 7000] {
+        let body = app
+            .get_json(&format!(
+                "/v1/runs/{id}/trace?channels=t,z&max_points={max_points}"
+            ))
+            .await;
+        let column = |index: usize| -> Vec<f64> {
+            body["channels"][index]["values"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect()
+        };
+        let (served_t, served_z) = (column(0), column(1));
+        assert_eq!(served_t.len(), served_z.len());
+        let rows = served_t.len();
+        assert!(
+            rows <= max_points && rows * 10 >= max_points * 9,
+            "{rows} rows for max_points={max_points}"
+        );
+        for (time, value) in served_t.iter().zip(&served_z) {
+            assert!(
+                stored.contains(&(time.to_bits(), value.to_bits())),
+                "max_points={max_points}: ({time}, {value}) is not a stored row"
+            );
+        }
+        assert_eq!(served_t[0], t[0], "max_points={max_points}: first row");
+        assert_eq!(served_z[0], z[0], "max_points={max_points}: first row");
+        assert_eq!(
+            served_t[rows - 1],
+            t[t.len() - 1],
+            "max_points={max_points}: last row"
+        );
+        assert!(served_t.windows(2).all(|w| w[0] < w[1]), "in time order");
+    }
+    app.stop().await;
+}
