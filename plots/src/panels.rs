@@ -351,6 +351,36 @@ mod tests {
         assert_eq!(lettered(53, "x"), "(bb) x");
     }
 
+    /// The columns and units the figures read are those of the simulation's channel table.
+    #[test]
+    fn figures_read_the_channels_of_the_trace_table_in_their_units() {
+        use rovlab_sim::experiment::channels::{ChannelSet, unit_of};
+        for dof in &DOFS {
+            assert_eq!(unit_of(dof.column), Some(dof.unit), "{}", dof.column);
+            let error = format!("error_{}", dof.column);
+            let reference = format!("{}_ref", dof.column);
+            assert_eq!(
+                unit_of(&reference).is_some(),
+                dof.has_reference,
+                "{reference}"
+            );
+            if dof.has_reference {
+                assert_eq!(unit_of(&error), Some(dof.unit), "{error}");
+            }
+        }
+        let set = ChannelSet::standard();
+        let thrusters = (1..)
+            .take_while(|number| set.get(&format!("thrust_{number}")).is_some())
+            .count();
+        assert_eq!(thrusters, 4);
+        assert_eq!(
+            unit_of("thrust_1"),
+            Some("N"),
+            "the thrust figure's f_t (N)"
+        );
+        assert!(unit_of("payload_attached").is_some());
+    }
+
     #[test]
     fn angle_differences_wrap_into_minus_pi_to_pi() {
         assert!((wrap_angle(2.0 * PI - 0.1) + 0.1).abs() < 1e-12);

@@ -13,7 +13,8 @@ use std::time::{Duration, Instant};
 use tokio::sync::watch;
 use tracing::{Instrument, info, info_span, warn};
 
-use rovlab_sim::experiment::trace::{DERIVED_CHANNELS, Trace, derive_channels};
+use rovlab_sim::experiment::channels::ChannelSet;
+use rovlab_sim::experiment::trace::Trace;
 use rovlab_sim::{Outcome, RunResult, Scenario, parse_scenario};
 
 use crate::queue::{self, Claim, EncodedSeries, FinishedRun, Renewal};
@@ -388,34 +389,14 @@ fn failed(error: String, wall_time: Duration) -> FinishedRun {
     }
 }
 
-/// The channels of [`DERIVED_CHANNELS`] that need not be stored: those [`derive_channels`]
-/// rebuilds from the others, with the run's scenario, to the bit. The check makes the store lossless
-/// whatever the core does; on every run measured, all twelve pass.
+/// The channels that need not be stored: the derived ones of the run's channel set, which
+/// [`derive_channels`](rovlab_sim::experiment::trace::derive_channels) rebuilds on read, to the bit
+/// (a unit test of the core, `derived_channels_rebuild_every_preset_bit_for_bit`, holds it to that).
 pub(crate) fn derivable_channels(scenario: &Scenario, trace: &Trace) -> Vec<String> {
-    let (columns, data) = trace
-        .columns
-        .iter()
-        .zip(&trace.data)
-        .filter(|(name, _)| !DERIVED_CHANNELS.contains(&name.as_str()))
-        .map(|(name, values)| (name.clone(), values.clone()))
-        .unzip();
-    let mut rebuilt = Trace { columns, data };
-    if derive_channels(scenario, &mut rebuilt).is_err() {
-        return Vec::new();
-    }
-    DERIVED_CHANNELS
-        .iter()
-        .filter(|name| match (trace.column(name), rebuilt.column(name)) {
-            (Some(original), Some(derived)) => {
-                original.len() == derived.len()
-                    && original
-                        .iter()
-                        .zip(derived)
-                        .all(|(a, b)| a.to_bits() == b.to_bits())
-            }
-            _ => false,
-        })
-        .map(|name| name.to_string())
+    ChannelSet::for_scenario(scenario)
+        .derived_names()
+        .into_iter()
+        .filter(|name| trace.column(name).is_some())
         .collect()
 }
 

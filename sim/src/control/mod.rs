@@ -17,9 +17,12 @@ pub mod qp;
 pub mod sliding_mode;
 pub mod system_id;
 
-use nalgebra::{Vector4, Vector6};
+use nalgebra::{Vector3, Vector4, Vector6};
+use serde::{Deserialize, Serialize};
 
+use crate::math::wrap_angle;
 use crate::plant::body::RigidBody;
+use crate::plant::dynamics::Attitude;
 use crate::reference::{Reference, ReferenceSample};
 
 /// Everything a controller may use at one evaluation.
@@ -110,4 +113,130 @@ pub struct ControllerContext<'a> {
     pub duration: f64,
     /// The thruster chain (for controllers that constrain thrust).
     pub thrusters: &'a crate::plant::thrusters::Thrusters,
+}
+
+/// Inertial → body force map of eq. (21) (a scenario's `control.force_transform`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ForceTransform {
+    Transpose,
+    Inverse,
+}
+
+/// Tracking error (20a)-(20b) over {x, y, z, ψ}; the yaw error wrapped to (−π, π].
+pub fn tracking_error(
+    reference: &ReferenceSample,
+    pose: &Vector6<f64>,
+    pose_rate: &Vector6<f64>,
+) -> (Vector4<f64>, Vector4<f64>) {
+    let error = Vector4::new(
+        reference.position[0] - pose[0],
+        reference.position[1] - pose[1],
+        reference.position[2] - pose[2],
+        wrap_angle(reference.position[3] - pose[5]),
+    );
+    let rate = Vector4::new(
+        reference.velocity[0] - pose_rate[0],
+        reference.velocity[1] - pose_rate[1],
+        reference.velocity[2] - pose_rate[2],
+        reference.velocity[3] - pose_rate[5],
+    );
+    (error, rate)
+}
+
+/// τ_d over {X, Y, Z, N} from τ_η,d: Jᵀ (default) or J⁻¹ as eq. (21) prints. With τ_η,d
+/// zero in roll and pitch only the last column of each angular block matters:
+/// (Tᵀ)₃₃ = cφ/cθ and (T⁻¹)₃₃ = cθ·cφ.
+pub fn body_force_4dof(
+    transform: ForceTransform,
+    attitude: &Attitude,
+    force_inertial: &Vector4<f64>,
+) -> Vector4<f64> {
+    let linear = attitude.rotation.transpose()
+        * Vector3::new(force_inertial[0], force_inertial[1], force_inertial[2]);
+    let [_, cos_roll, _, cos_pitch] = attitude.roll_pitch_trig;
+    let yaw_gain = match transform {
+        ForceTransform::Transpose => attitude.angular[(2, 2)],
+        ForceTransform::Inverse => cos_pitch * cos_roll,
+    };
+    Vector4::new(
+        linear[0],
+        linear[1],
+        linear[2],
+        yaw_gain * force_inertial[3],
+    )
+}
+
+/// The applied body force seen in the inertial frame over {X, Y, Z, N}: the inverse of the
+/// force transform in use (J⁻ᵀ = diag(R, T⁻ᵀ), with T⁻¹'s last column (−sθ, sφcθ, cφcθ), or J).
+pub fn inertial_force(
+    transform: ForceTransform,
+    attitude: &Attitude,
+    body_force: &Vector6<f64>,
+) -> Vector4<f64> {
+    let linear = attitude.rotation * Vector3::new(body_force[0], body_force[1], body_force[2]);
+    let [sin_roll, cos_roll, sin_pitch, cos_pitch] = attitude.roll_pitch_trig;
+    let yaw_row = match transform {
+        ForceTransform::Transpose => {
+            Vector3::new(-sin_pitch, sin_roll * cos_pitch, cos_roll * cos_pitch)
+        }
+        ForceTransform::Inverse => attitude.angular.row(2).transpose(),
+    };
+    let yaw = yaw_row.dot(&Vector3::new(body_force[3], body_force[4], body_force[5]));
+    Vector4::new(linear[0], linear[1], linear[2], yaw)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plant::dynamics;
+
+    fn attitude() -> (Vector6<f64>, Attitude) {
+        let pose = Vector6::new(1.0, -2.0, 0.5, 0.2, -0.15, 0.9);
+        (pose, Attitude::new(&pose))
+    }
+
+    #[test]
+    fn the_closed_form_force_transforms_equal_the_jacobian_products() {
+        let (pose, a) = attitude();
+        let j = dynamics::jacobian(&pose);
+        let j_inverse = j.try_inverse().unwrap();
+        let f = Vector4::new(30.0, -12.0, 7.0, 4.0);
+        let tau_eta = Vector6::new(f[0], f[1], f[2], 0.0, 0.0, f[3]);
+        for (transform, matrix) in [
+            (ForceTransform::Transpose, j.transpose()),
+            (ForceTransform::Inverse, j_inverse),
+        ] {
+            let full = matrix * tau_eta;
+            let expected = Vector4::new(full[0], full[1], full[2], full[5]);
+            assert!(
+                (body_force_4dof(transform, &a, &f) - expected).norm() < 1e-12,
+                "{transform:?}"
+            );
+        }
+        let body = Vector6::new(10.0, 5.0, -3.0, 0.4, -0.7, 2.0);
+        for (transform, matrix) in [
+            (ForceTransform::Transpose, j_inverse.transpose()),
+            (ForceTransform::Inverse, j),
+        ] {
+            let full = matrix * body;
+            let expected = Vector4::new(full[0], full[1], full[2], full[5]);
+            assert!(
+                (inertial_force(transform, &a, &body) - expected).norm() < 1e-12,
+                "{transform:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn force_transforms_agree_when_level_and_differ_when_tilted() {
+        let level = Attitude::new(&Vector6::new(0.0, 0.0, 0.0, 0.0, 0.0, 0.7));
+        let f = Vector4::new(1.0, 2.0, 3.0, 4.0);
+        let (t, i) = (ForceTransform::Transpose, ForceTransform::Inverse);
+        assert!((body_force_4dof(t, &level, &f) - body_force_4dof(i, &level, &f)).norm() < 1e-15);
+        let (_, tilted) = attitude();
+        assert!(
+            (body_force_4dof(t, &tilted, &f)[3] - body_force_4dof(i, &tilted, &f)[3]).abs() > 1e-3
+        );
+    }
 }

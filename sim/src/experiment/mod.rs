@@ -1,6 +1,7 @@
 //! The experiment layer: a scenario as data, its presets, the closed-loop simulation, the trace it
-//! records, and the metrics and tables of Table 1.
+//! records (its channels in one table, [`channels`]), and the metrics and tables of Table 1.
 
+pub mod channels;
 pub mod metrics;
 pub mod presets;
 pub mod scenario;

@@ -13,6 +13,8 @@ use crate::plant::payload::PayloadParams;
 use crate::plant::vehicle::{Environment, VehicleParams};
 use crate::reference::TrajectorySpec;
 
+pub use crate::control::ForceTransform;
+
 /// Longest simulated duration accepted (s): an hour at 100 Hz is 360 000 steps.
 pub const MAX_DURATION_S: f64 = 3600.0;
 /// Most plant steps one run may take.
@@ -93,13 +95,6 @@ pub struct ControlOptions {
     /// Reset the controller's internal states at every payload event (the authors' runs restarted
     /// their simulation at the pickup).
     pub reset_on_payload_event: bool,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ForceTransform {
-    Transpose,
-    Inverse,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -2,6 +2,9 @@
 
 use std::fmt::Write as _;
 
+use crate::experiment::channels::{Channel, ChannelSet};
+use crate::experiment::scenario::Scenario;
+
 /// Columns of equal length; `t` first. Column-major so a store can compress each channel alone.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Trace {
@@ -17,28 +20,10 @@ pub struct Series {
     pub values: Vec<f64>,
 }
 
-/// Column names of every trace, in order.
+/// Column names of every trace of the standard channel set, in order
+/// ([`ChannelSet::standard`]; a run's own set is [`ChannelSet::for_scenario`]).
 pub fn trace_columns() -> Vec<String> {
-    let mut c: Vec<String> = [
-        "t", "x", "y", "z", "phi", "theta", "psi", "u", "v", "w", "p", "q", "r",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    const DOF: [&str; 4] = ["x", "y", "z", "psi"];
-    c.extend(DOF.iter().map(|d| format!("{d}_ref")));
-    c.extend(DOF.iter().map(|d| format!("{d}_ref_dot")));
-    c.extend(DOF.iter().map(|d| format!("error_{d}")));
-    c.extend(
-        ["tau_x", "tau_y", "tau_z", "tau_n"]
-            .iter()
-            .map(|s| s.to_string()),
-    );
-    for name in ["desired_thrust", "thrust", "voltage"] {
-        c.extend((1..=4).map(|i| format!("{name}_{i}")));
-    }
-    c.push("payload_attached".into());
-    c
+    ChannelSet::standard().names()
 }
 
 impl Trace {
@@ -116,6 +101,56 @@ mod tests {
     }
 
     #[test]
+    fn the_constant_list_of_derived_channels_is_the_tables() {
+        assert_eq!(ChannelSet::standard().derived_names(), DERIVED_CHANNELS);
+    }
+
+    /// What the worker once checked on every run before storing a trace without its derived
+    /// channels: every controller, both variants, both force transforms, across the pickup.
+    #[test]
+    fn derived_channels_rebuild_every_preset_bit_for_bit() {
+        use crate::experiment::presets::{PAPER_CONTROLLERS, PICKUP_TIME_S, VARIANTS, preset};
+        use crate::experiment::scenario::ForceTransform;
+        let controllers = PAPER_CONTROLLERS.iter().chain(&["open_loop"]);
+        for (controller, variant) in controllers.flat_map(|c| VARIANTS.iter().map(move |v| (c, v)))
+        {
+            for transform in [ForceTransform::Transpose, ForceTransform::Inverse] {
+                let mut scenario = preset("paper", Some(controller), Some(variant)).unwrap();
+                scenario.simulation.duration_s = PICKUP_TIME_S + 3.0;
+                scenario.control.force_transform = transform;
+                let full = crate::run(&scenario).unwrap().trace;
+                let set = ChannelSet::for_scenario(&scenario);
+                let mut stripped = full.clone();
+                for name in set.derived_names() {
+                    let i = stripped.columns.iter().position(|c| *c == name).unwrap();
+                    stripped.columns.remove(i);
+                    stripped.data.remove(i);
+                }
+                derive_channels(&scenario, &mut stripped).unwrap();
+                assert_eq!(stripped.columns, full.columns);
+                for (name, (a, b)) in full
+                    .columns
+                    .iter()
+                    .zip(full.data.iter().zip(&stripped.data))
+                {
+                    let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+                    assert!(same, "{controller}/{variant}/{transform:?}: {name} differs");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_missing_source_is_named() {
+        let scenario = crate::experiment::presets::preset("paper", None, None).unwrap();
+        let mut trace = Trace::new(vec!["t".into(), "x".into()], 1);
+        trace.push(&[0.0, 1.0]);
+        let error = derive_channels(&scenario, &mut trace).unwrap_err();
+        assert_eq!(error.channel, "error_x");
+        assert_eq!(error.source_channel, "x_ref");
+    }
+
+    #[test]
     fn csv_round_trips_numbers_exactly() {
         let mut t = Trace::new(vec!["t".into(), "x".into()], 2);
         t.push(&[0.1, 1.0 / 3.0]);
@@ -133,27 +168,25 @@ mod tests {
     }
 }
 
-/// Channels that are functions of other channels of the same row (and of the scenario): a store
-/// may leave them out and rebuild them bit for bit with [`derive_channels`]. They are the costly
-/// ones to compress for chattering controllers (sliding mode changes them every sample).
+/// The derived channels of the standard set ([`ChannelSet::derived_names`]), as a constant for
+/// callers that list them; `the_constant_list_of_derived_channels_is_the_tables` keeps it equal
+/// to the table. They are the costly ones to compress for chattering controllers (sliding mode
+/// changes them every sample); see [`Derivation`] for how each is rebuilt.
 ///
-/// - `error_{x,y,z}` = `{x,y,z}_ref` − `{x,y,z}`, `error_psi` = wrap(`psi_ref` − `psi`), eq. (20a);
-/// - `thrust_i` = f(`voltage_i`), eq. (19) with the dead-band;
-/// - `desired_thrust_i` = T₄⁻¹·τ_d(`phi`, `theta`, `psi`, `tau_*`), eqs. (21)-(22); for open loop,
-///   where there is no τ, the applied thrust.
+/// [`Derivation`]: crate::experiment::channels::Derivation
 pub const DERIVED_CHANNELS: [&str; 12] = [
     "error_x",
     "error_y",
     "error_z",
     "error_psi",
-    "thrust_1",
-    "thrust_2",
-    "thrust_3",
-    "thrust_4",
     "desired_thrust_1",
     "desired_thrust_2",
     "desired_thrust_3",
     "desired_thrust_4",
+    "thrust_1",
+    "thrust_2",
+    "thrust_3",
+    "thrust_4",
 ];
 
 /// A channel [`derive_channels`] cannot rebuild: one of its sources is missing.
@@ -164,122 +197,46 @@ pub struct MissingChannel {
     pub source_channel: String,
 }
 
-/// The channels a derived channel is computed from (empty for a stored one).
+/// The channels a derived channel of the standard set is computed from (empty for a recorded one).
 pub fn derivation_sources(channel: &str) -> Vec<String> {
-    let dof = |d: &str| vec![format!("{d}_ref"), d.to_string()];
-    match channel {
-        "error_x" => dof("x"),
-        "error_y" => dof("y"),
-        "error_z" => dof("z"),
-        "error_psi" => dof("psi"),
-        c if c.starts_with("thrust_") => vec![c.replacen("thrust", "voltage", 1)],
-        c if c.starts_with("desired_thrust_") => [
-            "phi",
-            "theta",
-            "psi",
-            "tau_x",
-            "tau_y",
-            "tau_z",
-            "tau_n",
-            "voltage_1",
-            "voltage_2",
-            "voltage_3",
-            "voltage_4",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect(),
-        _ => Vec::new(),
-    }
+    ChannelSet::standard().sources(channel)
 }
 
-/// Add to `trace` every channel of [`DERIVED_CHANNELS`] it lacks, computed from its other channels
-/// exactly as the simulation computed them (same operations, so the same bits), and put the
-/// columns back in the order of [`trace_columns`].
-pub fn derive_channels(
-    scenario: &crate::Scenario,
-    trace: &mut Trace,
-) -> Result<(), MissingChannel> {
-    use crate::experiment::scenario::ControllerSpec;
-    use crate::experiment::simulation::body_force_4dof;
-    use crate::plant::dynamics::Attitude;
-    use crate::plant::thrusters::Thrusters;
-    use nalgebra::{Vector4, Vector6};
-
-    let missing: Vec<&str> = DERIVED_CHANNELS
-        .iter()
-        .copied()
-        .filter(|c| trace.column(c).is_none())
+/// Add to `trace` every derived channel of the scenario's [`ChannelSet`] it lacks, computed from
+/// its other channels exactly as the simulation computed them (same operations, so the same bits),
+/// and put the columns back in the order of the set.
+pub fn derive_channels(scenario: &Scenario, trace: &mut Trace) -> Result<(), MissingChannel> {
+    let set = ChannelSet::for_scenario(scenario);
+    let missing: Vec<&Channel> = set
+        .derived()
+        .filter(|c| trace.column(&c.name).is_none())
         .collect();
     if missing.is_empty() {
         return Ok(());
     }
-    let source = |trace: &Trace, channel: &str, name: &str| -> Result<Vec<f64>, MissingChannel> {
-        trace
-            .column(name)
-            .map(<[f64]>::to_vec)
-            .ok_or_else(|| MissingChannel {
-                channel: channel.to_string(),
+    let rows = trace.len();
+    let mut derived = Vec::with_capacity(missing.len());
+    for channel in missing {
+        let mut column = |name: &str| {
+            trace.column(name).ok_or_else(|| MissingChannel {
+                channel: channel.name.clone(),
                 source_channel: name.to_string(),
             })
-    };
-    let thrusters = Thrusters::new(&scenario.vehicle.thrusters);
-    let open_loop = matches!(scenario.controller, ControllerSpec::OpenLoop(_));
-    let rows = trace.len();
-    for channel in missing {
-        let values: Vec<f64> = if let Some(dof) = channel.strip_prefix("error_") {
-            let (reference, actual) = (
-                source(trace, channel, &format!("{dof}_ref"))?,
-                source(trace, channel, dof)?,
-            );
-            let wrap = dof == "psi";
-            (0..rows)
-                .map(|r| {
-                    let e = reference[r] - actual[r];
-                    if wrap { crate::math::wrap_angle(e) } else { e }
-                })
-                .collect()
-        } else if let Some(i) = channel.strip_prefix("desired_thrust_") {
-            let i: usize = i.parse::<usize>().expect("listed channel") - 1;
-            if open_loop {
-                let v = source(trace, channel, &format!("voltage_{}", i + 1))?;
-                v.iter().map(|v| thrusters.thrust_at(i, *v)).collect()
-            } else {
-                let names = ["phi", "theta", "psi", "tau_x", "tau_y", "tau_z", "tau_n"];
-                let cols: Vec<Vec<f64>> = names
-                    .iter()
-                    .map(|n| source(trace, channel, n))
-                    .collect::<Result<_, _>>()?;
-                (0..rows)
-                    .map(|r| {
-                        let pose = Vector6::new(0.0, 0.0, 0.0, cols[0][r], cols[1][r], cols[2][r]);
-                        let force = Vector4::new(cols[3][r], cols[4][r], cols[5][r], cols[6][r]);
-                        let body = body_force_4dof(
-                            scenario.control.force_transform,
-                            &Attitude::new(&pose),
-                            &force,
-                        );
-                        thrusters.allocate(&body)[i]
-                    })
-                    .collect()
-            }
-        } else {
-            let i: usize = channel
-                .strip_prefix("thrust_")
-                .and_then(|i| i.parse().ok())
-                .expect("listed channel");
-            let v = source(trace, channel, &format!("voltage_{i}"))?;
-            v.iter().map(|v| thrusters.thrust_at(i - 1, *v)).collect()
         };
-        trace.columns.push(channel.to_string());
+        let values = set
+            .derive(channel, scenario, rows, &mut column)?
+            .expect("a derived channel");
+        derived.push((channel.name.clone(), values));
+    }
+    for (name, values) in derived {
+        trace.columns.push(name);
         trace.data.push(values);
     }
-    let order = trace_columns();
     let mut pairs: Vec<(String, Vec<f64>)> = std::mem::take(&mut trace.columns)
         .into_iter()
         .zip(std::mem::take(&mut trace.data))
         .collect();
-    pairs.sort_by_key(|(name, _)| order.iter().position(|o| o == name).unwrap_or(usize::MAX));
+    pairs.sort_by_key(|(name, _)| set.position(name).unwrap_or(usize::MAX));
     (trace.columns, trace.data) = pairs.into_iter().unzip();
     Ok(())
 }

@@ -1,0 +1,532 @@
+//! The channels of a trace in one table: name, unit, and how each is produced.
+//!
+//! Recording (the simulation's row), derivation (the channels a store may leave out and rebuild),
+//! the CSV header and the figures' units all read [`CHANNEL_TABLE`]. A new channel is one entry
+//! there. A group present only in some runs (an estimator's columns) is an entry with its own
+//! [`Presence`]; a group with one member per thruster is [`Members::PerThruster`]; [`ChannelSet`]
+//! expands the table for one run's [`RunShape`].
+
+use nalgebra::Vector4;
+
+use crate::control::{ForceTransform, body_force_4dof};
+use crate::experiment::scenario::{ControllerSpec, Scenario};
+use crate::math::wrap_angle;
+use crate::plant::dynamics::Attitude;
+use crate::plant::thrusters::{THRUSTERS, ThrustCommand, Thrusters};
+use crate::reference::ReferenceSample;
+
+/// What the loop writes into a channel at a logged sample: one component of one of its signals.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Signal {
+    /// Simulated time (s).
+    Time,
+    /// The plant state [η ν], eq. (1): pose then body velocity.
+    State,
+    /// The reference η_t over {x, y, z, ψ}.
+    ReferencePosition,
+    /// Its derivative η̇_t.
+    ReferenceVelocity,
+    /// The tracking error η̃ over {x, y, z, ψ}, eq. (20a).
+    TrackingError,
+    /// The controller's inertial force τ_η,d over {X, Y, Z, N}.
+    ForceInertial,
+    /// Desired thrust per thruster f_t,d, eq. (22).
+    DesiredThrust,
+    /// Thrust the plant receives, eq. (19).
+    Thrust,
+    /// Thruster voltage after the inverse fit and saturation.
+    Voltage,
+    /// How many payloads the vehicle holds.
+    PayloadsHeld,
+}
+
+/// How a channel is rebuilt from the other channels of its row (and the scenario), bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Derivation {
+    /// `error_d` = `d_ref` − `d` (the yaw error wrapped), eq. (20a).
+    TrackingError,
+    /// `thrust_i` = f(`voltage_i`), eq. (19) with the dead-band.
+    Thrust,
+    /// `desired_thrust_i` = T₄⁻¹·τ_d(`phi`, `theta`, `psi`, `tau_*`), eqs. (21)-(22); for open loop,
+    /// where there is no τ, the applied thrust f(`voltage_i`).
+    DesiredThrust,
+}
+
+/// How a channel comes to be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Production {
+    /// Recorded from the loop, and only so.
+    Recorded,
+    /// Recorded from the loop, and a function of other channels: a store may leave it out and
+    /// rebuild it with [`Derivation`].
+    Derived(Derivation),
+}
+
+/// The column names of a table entry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Members {
+    /// These names, reading components `first`, `first + 1`, ...
+    Named(&'static [&'static str]),
+    /// `{prefix}_1` … `{prefix}_n`, one per thruster of the run.
+    PerThruster(&'static str),
+}
+
+/// When an entry's channels are in a run's trace.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Presence {
+    /// In every trace.
+    Always,
+}
+
+/// What a run's trace holds besides the fixed channels: the size of its channel groups.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunShape {
+    pub thrusters: usize,
+}
+
+impl Default for RunShape {
+    /// The Kaxan of the paper.
+    fn default() -> Self {
+        Self {
+            thrusters: THRUSTERS,
+        }
+    }
+}
+
+impl RunShape {
+    pub fn of(_scenario: &Scenario) -> Self {
+        Self::default()
+    }
+}
+
+impl Presence {
+    fn holds(self, _shape: &RunShape) -> bool {
+        match self {
+            Presence::Always => true,
+        }
+    }
+}
+
+/// One entry of the channel table: a channel or a family of them of one unit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChannelGroup {
+    pub members: Members,
+    pub unit: &'static str,
+    pub signal: Signal,
+    /// The component of `signal` the first member reads; the next members read the next ones.
+    pub first: usize,
+    pub production: Production,
+    pub presence: Presence,
+}
+
+const fn group(
+    members: Members,
+    unit: &'static str,
+    signal: Signal,
+    first: usize,
+    production: Production,
+) -> ChannelGroup {
+    ChannelGroup {
+        members,
+        unit,
+        signal,
+        first,
+        production,
+        presence: Presence::Always,
+    }
+}
+
+use Members::{Named, PerThruster};
+use Production::{Derived, Recorded};
+
+/// Every channel a trace may hold, in column order.
+pub const CHANNEL_TABLE: &[ChannelGroup] = &[
+    group(Named(&["t"]), "s", Signal::Time, 0, Recorded),
+    group(Named(&["x", "y", "z"]), "m", Signal::State, 0, Recorded),
+    group(
+        Named(&["phi", "theta", "psi"]),
+        "rad",
+        Signal::State,
+        3,
+        Recorded,
+    ),
+    group(Named(&["u", "v", "w"]), "m/s", Signal::State, 6, Recorded),
+    group(Named(&["p", "q", "r"]), "rad/s", Signal::State, 9, Recorded),
+    group(
+        Named(&["x_ref", "y_ref", "z_ref"]),
+        "m",
+        Signal::ReferencePosition,
+        0,
+        Recorded,
+    ),
+    group(
+        Named(&["psi_ref"]),
+        "rad",
+        Signal::ReferencePosition,
+        3,
+        Recorded,
+    ),
+    group(
+        Named(&["x_ref_dot", "y_ref_dot", "z_ref_dot"]),
+        "m/s",
+        Signal::ReferenceVelocity,
+        0,
+        Recorded,
+    ),
+    group(
+        Named(&["psi_ref_dot"]),
+        "rad/s",
+        Signal::ReferenceVelocity,
+        3,
+        Recorded,
+    ),
+    group(
+        Named(&["error_x", "error_y", "error_z"]),
+        "m",
+        Signal::TrackingError,
+        0,
+        Derived(Derivation::TrackingError),
+    ),
+    group(
+        Named(&["error_psi"]),
+        "rad",
+        Signal::TrackingError,
+        3,
+        Derived(Derivation::TrackingError),
+    ),
+    group(
+        Named(&["tau_x", "tau_y", "tau_z"]),
+        "N",
+        Signal::ForceInertial,
+        0,
+        Recorded,
+    ),
+    group(Named(&["tau_n"]), "N·m", Signal::ForceInertial, 3, Recorded),
+    group(
+        PerThruster("desired_thrust"),
+        "N",
+        Signal::DesiredThrust,
+        0,
+        Derived(Derivation::DesiredThrust),
+    ),
+    group(
+        PerThruster("thrust"),
+        "N",
+        Signal::Thrust,
+        0,
+        Derived(Derivation::Thrust),
+    ),
+    group(PerThruster("voltage"), "V", Signal::Voltage, 0, Recorded),
+    group(
+        Named(&["payload_attached"]),
+        "count",
+        Signal::PayloadsHeld,
+        0,
+        Recorded,
+    ),
+];
+
+/// One column of a run's trace.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Channel {
+    pub name: String,
+    pub unit: &'static str,
+    pub signal: Signal,
+    /// Which component of `signal` it reads.
+    pub component: usize,
+    pub production: Production,
+}
+
+impl Channel {
+    pub fn derivation(&self) -> Option<Derivation> {
+        match self.production {
+            Production::Recorded => None,
+            Production::Derived(derivation) => Some(derivation),
+        }
+    }
+}
+
+/// The pose component η_i of each controlled DOF {x, y, z, ψ}.
+const POSE_OF_DOF: [usize; 4] = [0, 1, 2, 5];
+
+/// The values of the loop at one logged sample, which the channels read.
+pub struct Sample<'a> {
+    pub time: f64,
+    /// Plant state [η ν].
+    pub state: &'a [f64],
+    pub reference: &'a ReferenceSample,
+    pub error: &'a Vector4<f64>,
+    pub force_inertial: &'a Vector4<f64>,
+    pub command: &'a ThrustCommand,
+    pub payloads_held: usize,
+}
+
+impl Sample<'_> {
+    fn value(&self, signal: Signal, component: usize) -> f64 {
+        match signal {
+            Signal::Time => self.time,
+            Signal::State => self.state[component],
+            Signal::ReferencePosition => self.reference.position[component],
+            Signal::ReferenceVelocity => self.reference.velocity[component],
+            Signal::TrackingError => self.error[component],
+            Signal::ForceInertial => self.force_inertial[component],
+            Signal::DesiredThrust => self.command.desired_thrust[component],
+            Signal::Thrust => self.command.thrust[component],
+            Signal::Voltage => self.command.voltage[component],
+            Signal::PayloadsHeld => self.payloads_held as f64,
+        }
+    }
+}
+
+/// The channels of one run's trace, in column order: [`CHANNEL_TABLE`] expanded for a [`RunShape`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChannelSet {
+    channels: Vec<Channel>,
+}
+
+impl ChannelSet {
+    pub fn new(shape: &RunShape) -> Self {
+        let mut channels = Vec::new();
+        for group in CHANNEL_TABLE.iter().filter(|g| g.presence.holds(shape)) {
+            let names: Vec<String> = match group.members {
+                Members::Named(names) => names.iter().map(|n| n.to_string()).collect(),
+                Members::PerThruster(prefix) => (1..=shape.thrusters)
+                    .map(|i| format!("{prefix}_{i}"))
+                    .collect(),
+            };
+            channels.extend(names.into_iter().enumerate().map(|(k, name)| Channel {
+                name,
+                unit: group.unit,
+                signal: group.signal,
+                component: group.first + k,
+                production: group.production,
+            }));
+        }
+        Self { channels }
+    }
+
+    /// The channels of the paper's vehicle (four thrusters), the shape of every run today.
+    pub fn standard() -> Self {
+        Self::new(&RunShape::default())
+    }
+
+    pub fn for_scenario(scenario: &Scenario) -> Self {
+        Self::new(&RunShape::of(scenario))
+    }
+
+    pub fn iter(&self) -> impl Iterator<Item = &Channel> {
+        self.channels.iter()
+    }
+
+    pub fn len(&self) -> usize {
+        self.channels.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.channels.is_empty()
+    }
+
+    /// Column names, in order (the CSV header).
+    pub fn names(&self) -> Vec<String> {
+        self.channels.iter().map(|c| c.name.clone()).collect()
+    }
+
+    pub fn get(&self, name: &str) -> Option<&Channel> {
+        self.channels.iter().find(|c| c.name == name)
+    }
+
+    pub fn position(&self, name: &str) -> Option<usize> {
+        self.channels.iter().position(|c| c.name == name)
+    }
+
+    /// The channels a store may leave out and rebuild.
+    pub fn derived(&self) -> impl Iterator<Item = &Channel> {
+        self.channels.iter().filter(|c| c.derivation().is_some())
+    }
+
+    pub fn derived_names(&self) -> Vec<String> {
+        self.derived().map(|c| c.name.clone()).collect()
+    }
+
+    fn name_of(&self, signal: Signal, component: usize) -> &str {
+        self.channels
+            .iter()
+            .find(|c| c.signal == signal && c.component == component)
+            .map(|c| c.name.as_str())
+            .expect("the table records every signal a derivation reads")
+    }
+
+    /// The channels `channel` is derived from, in the order they are read (empty for a recorded or
+    /// unknown one). For `desired_thrust_*` both the closed-loop and the open-loop sources.
+    pub fn sources(&self, channel: &str) -> Vec<String> {
+        let Some(channel) = self.get(channel) else {
+            return Vec::new();
+        };
+        let names: Vec<&str> = match channel.derivation() {
+            None => Vec::new(),
+            Some(Derivation::TrackingError) => vec![
+                self.name_of(Signal::ReferencePosition, channel.component),
+                self.name_of(Signal::State, POSE_OF_DOF[channel.component]),
+            ],
+            Some(Derivation::Thrust) => vec![self.name_of(Signal::Voltage, channel.component)],
+            Some(Derivation::DesiredThrust) => {
+                let mut names = self.closed_loop_thrust_sources();
+                names.extend(
+                    self.channels
+                        .iter()
+                        .filter(|c| c.signal == Signal::Voltage)
+                        .map(|c| c.name.as_str()),
+                );
+                names
+            }
+        };
+        names.into_iter().map(str::to_string).collect()
+    }
+
+    /// φ, θ, ψ and τ_η,d: what T₄⁻¹·τ_d of eqs. (21)-(22) reads.
+    fn closed_loop_thrust_sources(&self) -> Vec<&str> {
+        let mut names: Vec<&str> = (3..6).map(|i| self.name_of(Signal::State, i)).collect();
+        names.extend((0..4).map(|i| self.name_of(Signal::ForceInertial, i)));
+        names
+    }
+
+    /// Write one row of the trace from the loop's values.
+    pub fn record(&self, sample: &Sample, row: &mut Vec<f64>) {
+        row.clear();
+        row.extend(
+            self.channels
+                .iter()
+                .map(|c| sample.value(c.signal, c.component)),
+        );
+    }
+
+    /// The values of a derived `channel` over a trace's rows, from its sources: the same
+    /// operations as the loop, so the same bits. `column(name)` reads a source.
+    pub fn derive<'t, E>(
+        &self,
+        channel: &Channel,
+        scenario: &Scenario,
+        rows: usize,
+        column: &mut dyn FnMut(&str) -> Result<&'t [f64], E>,
+    ) -> Result<Option<Vec<f64>>, E> {
+        let i = channel.component;
+        let thrusters = || Thrusters::new(&scenario.vehicle.thrusters);
+        let values = match channel.derivation() {
+            None => return Ok(None),
+            Some(Derivation::TrackingError) => {
+                let reference = column(self.name_of(Signal::ReferencePosition, i))?;
+                let actual = column(self.name_of(Signal::State, POSE_OF_DOF[i]))?;
+                let wrap = i == 3;
+                (0..rows)
+                    .map(|r| {
+                        let e = reference[r] - actual[r];
+                        if wrap { wrap_angle(e) } else { e }
+                    })
+                    .collect()
+            }
+            Some(Derivation::Thrust) => {
+                let thrusters = thrusters();
+                let voltage = column(self.name_of(Signal::Voltage, i))?;
+                voltage.iter().map(|v| thrusters.thrust_at(i, *v)).collect()
+            }
+            Some(Derivation::DesiredThrust)
+                if matches!(scenario.controller, ControllerSpec::OpenLoop(_)) =>
+            {
+                let thrusters = thrusters();
+                let voltage = column(self.name_of(Signal::Voltage, i))?;
+                voltage.iter().map(|v| thrusters.thrust_at(i, *v)).collect()
+            }
+            Some(Derivation::DesiredThrust) => {
+                let thrusters = thrusters();
+                let sources: Vec<&[f64]> = self
+                    .closed_loop_thrust_sources()
+                    .into_iter()
+                    .map(&mut *column)
+                    .collect::<Result<_, _>>()?;
+                let transform = scenario.control.force_transform;
+                (0..rows)
+                    .map(|r| {
+                        let at = |k: usize| sources[k][r];
+                        let force = Vector4::new(at(3), at(4), at(5), at(6));
+                        desired_thrust(&thrusters, transform, [at(0), at(1), at(2)], &force)[i]
+                    })
+                    .collect()
+            }
+        };
+        Ok(Some(values))
+    }
+}
+
+/// T₄⁻¹·τ_d at attitude (φ, θ, ψ), eqs. (21)-(22).
+fn desired_thrust(
+    thrusters: &Thrusters,
+    transform: ForceTransform,
+    [roll, pitch, yaw]: [f64; 3],
+    force_inertial: &Vector4<f64>,
+) -> Vector4<f64> {
+    let pose = nalgebra::Vector6::new(0.0, 0.0, 0.0, roll, pitch, yaw);
+    let body = body_force_4dof(transform, &Attitude::new(&pose), force_inertial);
+    thrusters.allocate(&body)
+}
+
+/// The unit of a channel of the standard set, e.g. `"m"` for `x`; `None` for an unknown name.
+pub fn unit_of(name: &str) -> Option<&'static str> {
+    ChannelSet::standard().get(name).map(|c| c.unit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_unique_and_time_comes_first() {
+        let set = ChannelSet::standard();
+        let names = set.names();
+        assert_eq!(names[0], "t");
+        for (k, name) in names.iter().enumerate() {
+            assert!(!names[..k].contains(name), "{name} twice");
+        }
+        assert_eq!(set.len(), 42);
+    }
+
+    #[test]
+    fn groups_per_thruster_follow_the_run_shape() {
+        let six = ChannelSet::new(&RunShape { thrusters: 6 });
+        assert!(six.get("voltage_6").is_some());
+        assert!(ChannelSet::standard().get("voltage_5").is_none());
+        assert_eq!(six.len(), ChannelSet::standard().len() + 3 * 2);
+        assert_eq!(six.get("thrust_6").unwrap().component, 5);
+    }
+
+    #[test]
+    fn derived_channels_name_their_sources() {
+        let set = ChannelSet::standard();
+        assert_eq!(set.sources("error_psi"), ["psi_ref", "psi"]);
+        assert_eq!(set.sources("error_y"), ["y_ref", "y"]);
+        assert_eq!(set.sources("thrust_3"), ["voltage_3"]);
+        assert_eq!(set.sources("desired_thrust_2").len(), 3 + 4 + 4);
+        assert!(set.sources("x").is_empty());
+        assert!(set.sources("nope").is_empty());
+        for channel in set.derived() {
+            for source in set.sources(&channel.name) {
+                let source = set.get(&source).expect("a source is a channel");
+                assert_eq!(
+                    source.derivation(),
+                    None,
+                    "{} from a derived one",
+                    channel.name
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn units_follow_the_quantity() {
+        assert_eq!(unit_of("x"), Some("m"));
+        assert_eq!(unit_of("psi_ref_dot"), Some("rad/s"));
+        assert_eq!(unit_of("tau_n"), Some("N·m"));
+        assert_eq!(unit_of("voltage_2"), Some("V"));
+        assert_eq!(unit_of("error_psi"), Some("rad"));
+        assert_eq!(unit_of("nope"), None);
+    }
+}
