@@ -71,7 +71,8 @@ pub struct Config {
     #[arg(long, env = "ROVLAB_LOG_JSON", default_value_t = false)]
     pub log_json: bool,
 
-    /// File of API tokens, one a line (`#` starts a comment); a line `sha256:<64 hex digits>` is
+    /// File of API tokens, one a line (`#` at the start or after a blank starts a comment; a
+    /// `#` inside a token is part of it); a line `sha256:<64 hex digits>` is
     /// a token given by its SHA-256. With tokens, every write needs `Authorization: Bearer`.
     #[arg(long, env = "ROVLAB_API_TOKEN_FILE")]
     pub api_token_file: Option<PathBuf>,
@@ -136,6 +137,29 @@ impl std::str::FromStr for Secret {
     }
 }
 
+/// Smallest and largest value of a duration setting (s).
+type DurationRange = (f64, f64);
+
+/// Highest per-client request rate (a 1 µs period).
+const MAX_RATE_PER_SECOND: f64 = 1e6;
+
+const DAY_S: f64 = 86_400.0;
+/// A lease is renewed every third of it, so it must leave the renewal a usable period.
+const LEASE_RANGE: DurationRange = (0.1, DAY_S);
+const REAP_INTERVAL_RANGE: DurationRange = (0.01, DAY_S);
+const RUN_TIMEOUT_RANGE: DurationRange = (0.01, 7.0 * DAY_S);
+const SHUTDOWN_GRACE_RANGE: DurationRange = (0.0, DAY_S);
+
+fn check_duration(flag: &str, value: f64, (low, high): DurationRange) -> Result<(), String> {
+    if value.is_finite() && (low..=high).contains(&value) {
+        Ok(())
+    } else {
+        Err(format!(
+            "--{flag} must be a number of seconds from {low} to {high}, got {value:e}"
+        ))
+    }
+}
+
 impl Config {
     /// Defaults for `database` with every other setting at its default (tests and embedding).
     pub fn with_database(database: impl Into<PathBuf>) -> Self {
@@ -145,20 +169,8 @@ impl Config {
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        fn positive(name: &str, value: f64) -> Result<(), String> {
-            if value.is_finite() && value > 0.0 {
-                Ok(())
-            } else {
-                Err(format!(
-                    "--{name} must be a positive number of seconds, got {value}"
-                ))
-            }
-        }
-        positive("lease-seconds", self.lease_seconds)?;
-        positive("reap-interval-seconds", self.reap_interval_seconds)?;
-        positive("run-timeout-seconds", self.run_timeout_seconds)?;
-        if !(self.shutdown_grace_seconds.is_finite() && self.shutdown_grace_seconds >= 0.0) {
-            return Err("--shutdown-grace-seconds must be zero or more".into());
+        for (flag, value, range) in self.durations() {
+            check_duration(flag, value, range)?;
         }
         if self.workers > 1024 {
             return Err("--workers must be at most 1024".into());
@@ -178,8 +190,12 @@ impl Config {
         if self.read_connections == 0 {
             return Err("--read-connections must be at least 1".into());
         }
-        if !(self.rate_limit_per_second.is_finite() && self.rate_limit_per_second >= 0.0) {
-            return Err("--rate-limit-per-second must be zero (off) or more".into());
+        if !(self.rate_limit_per_second.is_finite()
+            && (0.0..=MAX_RATE_PER_SECOND).contains(&self.rate_limit_per_second))
+        {
+            return Err(format!(
+                "--rate-limit-per-second must be zero (off) up to {MAX_RATE_PER_SECOND}"
+            ));
         }
         if self.rate_limit_burst == 0 {
             return Err("--rate-limit-burst must be at least 1".into());
@@ -188,6 +204,29 @@ impl Config {
             return Err("--max-grpc-message-bytes must be at least 1024".into());
         }
         Ok(())
+    }
+
+    /// Every duration setting with its flag and accepted range (s). The bounds keep each one a
+    /// valid `Duration` (and a lease's third a valid timer period) with room to spare.
+    fn durations(&self) -> [(&'static str, f64, DurationRange); 4] {
+        [
+            ("lease-seconds", self.lease_seconds, LEASE_RANGE),
+            (
+                "reap-interval-seconds",
+                self.reap_interval_seconds,
+                REAP_INTERVAL_RANGE,
+            ),
+            (
+                "run-timeout-seconds",
+                self.run_timeout_seconds,
+                RUN_TIMEOUT_RANGE,
+            ),
+            (
+                "shutdown-grace-seconds",
+                self.shutdown_grace_seconds,
+                SHUTDOWN_GRACE_RANGE,
+            ),
+        ]
     }
 
     /// Worker threads after resolving 0 to the number of cores.
@@ -215,5 +254,48 @@ impl Config {
 
     pub fn shutdown_grace(&self) -> Duration {
         Duration::from_secs_f64(self.shutdown_grace_seconds)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_duration_out_of_range_is_refused_naming_its_flag() {
+        let flags = [
+            "--lease-seconds",
+            "--reap-interval-seconds",
+            "--run-timeout-seconds",
+            "--shutdown-grace-seconds",
+        ];
+        for flag in flags {
+            for value in ["1e300", "-1", "NaN", "inf"] {
+                let argument = format!("{flag}={value}");
+                let config = Config::try_parse_from(["rovlab-server", &argument]).unwrap();
+                let error = config.validate().unwrap_err();
+                assert!(error.starts_with(flag), "{argument}: {error}");
+                assert!(error.contains("seconds from"), "{error}");
+            }
+        }
+        assert!(Config::with_database("x.db").validate().is_ok());
+    }
+
+    #[test]
+    fn every_accepted_duration_converts_without_panicking() {
+        let mut config = Config::with_database("x.db");
+        config.lease_seconds = LEASE_RANGE.1;
+        config.reap_interval_seconds = REAP_INTERVAL_RANGE.1;
+        config.run_timeout_seconds = RUN_TIMEOUT_RANGE.1;
+        config.shutdown_grace_seconds = SHUTDOWN_GRACE_RANGE.1;
+        config.validate().unwrap();
+        let _ = (
+            config.lease() / 3,
+            config.reap_interval(),
+            config.run_timeout(),
+        );
+        config.lease_seconds = LEASE_RANGE.0;
+        config.validate().unwrap();
+        assert!(config.lease() / 3 > Duration::ZERO);
     }
 }

@@ -19,7 +19,7 @@ use axum::response::{IntoResponse, Response};
 use sha2::{Digest, Sha256};
 
 use super::error::{ApiError, to_status};
-use super::rate_limit::RateLimiter;
+use super::rate_limit::{ClientKey, RateLimiter};
 use crate::config::Config;
 use crate::service::ServiceError;
 
@@ -61,6 +61,19 @@ fn constant_time_eq(a: &TokenDigest, b: &TokenDigest) -> bool {
     std::hint::black_box(difference) == 0
 }
 
+/// A line of the token file without its comment: a line whose first non-blank is `#`, or a `#`
+/// after a blank. A `#` inside a token is part of it (tokens have no blanks, so nothing is lost).
+fn without_comment(line: &str) -> &str {
+    let line = line.trim_start();
+    if line.starts_with('#') {
+        return "";
+    }
+    match line.find(|c: char| c.is_whitespace()) {
+        Some(blank) if line[blank..].trim_start().starts_with('#') => &line[..blank],
+        _ => line,
+    }
+}
+
 /// Shortest token accepted: anything shorter is too easy to guess.
 pub const MIN_TOKEN_CHARS: usize = 16;
 
@@ -81,8 +94,10 @@ impl Tokens {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("reading the API token file {}", path.display()))?;
         for (number, line) in text.lines().enumerate() {
-            let line = line.split('#').next().unwrap_or_default();
-            self.add(line, &format!("{} line {}", path.display(), number + 1))?;
+            self.add(
+                without_comment(line),
+                &format!("{} line {}", path.display(), number + 1),
+            )?;
         }
         Ok(())
     }
@@ -213,6 +228,20 @@ impl Guard {
             _ => None,
         };
         let needs_token = !self.tokens.is_empty() && (access == Access::Write || self.auth_reads);
+        let key = match valid {
+            Some(digest) => ClientKey::Token(digest),
+            None => ClientKey::Address(
+                request
+                    .extensions()
+                    .get::<ConnectInfo<SocketAddr>>()
+                    .map(|ConnectInfo(address)| address.ip()),
+            ),
+        };
+        // A failed attempt draws from its address's allowance too, so guessing tokens is
+        // limited like any other traffic.
+        if let Some(limiter) = &self.limiter {
+            limiter.check(key)?;
+        }
         if needs_token && valid.is_none() {
             return Err(match bearer {
                 None => ServiceError::Unauthenticated {
@@ -226,18 +255,6 @@ impl Guard {
                     rule: "the token is not one of this server's".into(),
                 },
             });
-        }
-        if let Some(limiter) = &self.limiter {
-            let key = match valid {
-                Some(digest) => super::rate_limit::ClientKey::Token(digest),
-                None => super::rate_limit::ClientKey::Address(
-                    request
-                        .extensions()
-                        .get::<ConnectInfo<SocketAddr>>()
-                        .map(|ConnectInfo(address)| address.ip()),
-                ),
-            };
-            limiter.check(key)?;
         }
         Ok(())
     }
@@ -292,6 +309,25 @@ mod tests {
         let tokens = Tokens::load(&config(&format!("sha256:{hex}"))).unwrap();
         assert!(tokens.accepts("correct-horse-battery").is_some());
         assert!(Tokens::load(&config("sha256:abc")).is_err());
+    }
+
+    #[test]
+    fn a_hash_inside_a_token_is_part_of_it_and_comments_are_dropped() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("tokens");
+        std::fs::write(
+            &file,
+            "# the lab's tokens\n  # indented comment\nabc#def-long-enough-token\n\
+             ends-with-hash-token# # a comment\n\n",
+        )
+        .unwrap();
+        let mut config = config("");
+        config.api_token_file = Some(file);
+        let tokens = Tokens::load(&config).unwrap();
+        assert_eq!(tokens.len(), 2);
+        assert!(tokens.accepts("abc#def-long-enough-token").is_some());
+        assert!(tokens.accepts("ends-with-hash-token#").is_some());
+        assert!(tokens.accepts("abc").is_none());
     }
 
     #[test]

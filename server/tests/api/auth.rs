@@ -238,3 +238,47 @@ async fn a_grpc_message_over_the_limit_is_refused_before_decoding() {
         .expect("a small message");
     app.stop().await;
 }
+
+#[tokio::test]
+async fn failed_authentication_is_rate_limited_per_client() {
+    let app = spawn_app_with(|config| {
+        with_token(config);
+        config.rate_limit_per_second = 2.0;
+        config.rate_limit_burst = 5;
+    })
+    .await;
+    let mut statuses = Vec::new();
+    for _ in 0..20 {
+        let response = app
+            .http
+            .post(app.url("/v1/runs"))
+            .bearer_auth("a-guessed-token-0000")
+            .json(&paper_pid())
+            .send()
+            .await
+            .unwrap();
+        statuses.push(response.status().as_u16());
+        if response.status() == 429 {
+            assert!(response.headers().contains_key("retry-after"));
+        }
+    }
+    assert!(
+        statuses[..5].iter().all(|&status| status == 403),
+        "{statuses:?}"
+    );
+    assert!(
+        statuses.iter().filter(|&&status| status == 429).count() >= 10,
+        "{statuses:?}"
+    );
+    // A client with a valid token has its own allowance.
+    let response = app
+        .http
+        .post(app.url("/v1/runs"))
+        .bearer_auth(TOKEN)
+        .json(&paper_pid())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 202);
+    app.stop().await;
+}
