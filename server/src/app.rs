@@ -3,6 +3,7 @@
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -10,8 +11,9 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinSet;
 use tower_http::trace::{DefaultMakeSpan, DefaultOnResponse, TraceLayer};
-use tracing::{Level, info, warn};
+use tracing::{Level, error, info, warn};
 
+use crate::api::serve::{self, ConnectionLimits};
 use crate::api::{self, auth, auth::Guard, auth::Tokens};
 use crate::config::Config;
 use crate::queue;
@@ -22,32 +24,29 @@ use crate::worker::{self, Phase, StopReason};
 /// How long runs stopped at the end of the grace period get to hand themselves back.
 const HANDBACK_DEADLINE: Duration = Duration::from_secs(5);
 
-/// A built application with its listeners bound (port 0 resolves here).
+/// A built application: configuration checked, tokens loaded, listeners bound (port 0 resolves
+/// here).
 pub struct Application {
     config: Config,
+    tokens: Tokens,
     listener: TcpListener,
     grpc_listener: Option<TcpListener>,
 }
 
 impl Application {
-    /// Validates the configuration and binds the listeners.
+    /// Validates the configuration, loads the tokens and binds the listeners.
     pub async fn build(config: Config) -> anyhow::Result<Application> {
         config.validate().map_err(anyhow::Error::msg)?;
         let tokens = Tokens::load(&config)?;
         auth::check_exposure(&config, &tokens)?;
-        let listener = TcpListener::bind(config.listen)
-            .await
-            .with_context(|| format!("binding {}", config.listen))?;
+        let listener = bind(config.listen).await?;
         let grpc_listener = match config.grpc_listen {
-            Some(address) => Some(
-                TcpListener::bind(address)
-                    .await
-                    .with_context(|| format!("binding {address}"))?,
-            ),
+            Some(address) => Some(bind(address).await?),
             None => None,
         };
         Ok(Application {
             config,
+            tokens,
             listener,
             grpc_listener,
         })
@@ -65,27 +64,59 @@ impl Application {
             .map(|l| l.local_addr().expect("a bound listener has an address"))
     }
 
-    /// Serves until `shutdown` completes, then shuts down gracefully.
+    /// Serves REST and gRPC on the listener (and gRPC alone on the gRPC listener) until
+    /// `shutdown` completes or a background task dies. Then: stop taking work, let running runs
+    /// finish within the grace period, stop the rest and hand them back to the queue. A dead
+    /// background task takes readiness down at once and ends the process with an error.
     pub async fn run(
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> anyhow::Result<()> {
-        run(self.config, self.listener, self.grpc_listener, shutdown).await
+        let Application {
+            config,
+            tokens,
+            listener,
+            grpc_listener,
+        } = self;
+        log_access(&config, &tokens);
+        let guard = Guard::new(&config, tokens);
+        let service = open_service(&config).await?;
+        let mut background = Background::start(&service);
+        let grpc = api::grpc_services(service.clone()).await?;
+        let (stop, stop_rx) = watch::channel(false);
+        let servers = serve_all(&service, &grpc, guard, listener, grpc_listener, stop_rx)?;
+
+        let ending = background.supervise(shutdown).await;
+        if let Ending::TaskDied(cause) = &ending {
+            error!(%cause, "a background task died: not ready, shutting down");
+        }
+        info!(
+            "shutting down: no new work; running runs get {:?}",
+            config.shutdown_grace()
+        );
+        service.stop_accepting();
+        grpc.health
+            .set_not_serving::<crate::pb::experiments_server::ExperimentsServer<api::grpc::GrpcApi>>()
+            .await;
+        let _ = stop.send(true);
+        background.drain(&service).await;
+        close_servers(servers).await;
+        service.store().close().await;
+        info!("stopped");
+        match ending {
+            Ending::Signal => Ok(()),
+            Ending::TaskDied(cause) => Err(anyhow::anyhow!("a background task died: {cause}")),
+        }
     }
 }
 
-/// Serves REST and gRPC on `listener` (and gRPC alone on `grpc_listener`) until `shutdown`
-/// completes. Then: stop taking work, let running runs finish within the grace period, stop the
-/// rest and hand them back to the queue.
-pub async fn run(
-    config: Config,
-    listener: TcpListener,
-    grpc_listener: Option<TcpListener>,
-    shutdown: impl Future<Output = ()> + Send + 'static,
-) -> anyhow::Result<()> {
-    config.validate().map_err(anyhow::Error::msg)?;
-    let tokens = Tokens::load(&config)?;
-    auth::check_exposure(&config, &tokens)?;
+async fn bind(address: SocketAddr) -> anyhow::Result<TcpListener> {
+    TcpListener::bind(address)
+        .await
+        .with_context(|| format!("binding {address}"))
+}
+
+fn log_access(config: &Config, tokens: &Tokens) {
     if !tokens.is_empty() {
         info!(
             tokens = tokens.len(),
@@ -93,7 +124,11 @@ pub async fn run(
             "API tokens required for writes"
         );
     }
-    let guard = Guard::new(&config, tokens);
+}
+
+/// Opens the store, returns leases that expired while the server was down, and builds the
+/// service on it.
+async fn open_service(config: &Config) -> anyhow::Result<Service> {
     let store = Store::open(&config.database, config.read_connections)
         .await
         .with_context(|| format!("opening the database {}", config.database.display()))?;
@@ -107,100 +142,74 @@ pub async fn run(
             "expired leases returned at start-up"
         );
     }
-    let service = Service::new(store.clone(), config.clone());
+    let service = Service::new(store, config.clone());
     service.counters().requeued.fetch_add(
         reaped.requeued.len() as u64,
         std::sync::atomic::Ordering::Relaxed,
     );
+    Ok(service)
+}
 
-    // Dropping `tasks` (if this future is dropped) aborts the workers and the reaper.
-    let mut tasks = JoinSet::new();
-    let (phase, phase_rx) = watch::channel(Phase::Running);
-    let workers = config.worker_count();
-    for index in 0..workers {
-        tasks.spawn(worker::run_worker(service.clone(), index, phase_rx.clone()));
-    }
-    tasks.spawn(reap_periodically(service.clone(), phase_rx.clone()));
-    tasks.spawn(checkpoint_periodically(store.clone(), phase_rx.clone()));
+/// Why serving ended.
+#[derive(Debug, PartialEq)]
+enum Ending {
+    /// The shutdown future completed.
+    Signal,
+    /// A worker, the reaper or the checkpointer ended while it should have been running.
+    TaskDied(String),
+}
 
-    let grpc = api::grpc_services(service.clone()).await?;
-    // Every request gets a span (method, path; never headers, which carry tokens), then the
-    // token check and the rate limit, then its route.
-    let layered = |router: axum::Router| {
-        router
-            .layer(axum::middleware::from_fn_with_state(
-                guard.clone(),
-                auth::guard,
-            ))
-            .layer(
-                TraceLayer::new_for_http()
-                    .make_span_with(DefaultMakeSpan::new().level(Level::INFO))
-                    .on_request(())
-                    .on_response(DefaultOnResponse::new().level(Level::DEBUG)),
-            )
-    };
-    let router = layered(
-        api::rest::router(service.clone())
-            .merge(api::figures::router(service.clone()))
-            .merge(api::dashboard::router())
-            .merge(grpc.router.clone()),
-    );
-    let grpc_router = layered(grpc.router.clone());
-    let (stop, stop_rx) = watch::channel(false);
-    let stopped = move |mut rx: watch::Receiver<bool>| async move {
-        let _ = rx.wait_for(|stop| *stop).await;
-    };
-    info!(address = %listener.local_addr()?, workers, database = %config.database.display(), "serving REST and gRPC");
-    let mut servers = JoinSet::new();
-    servers.spawn(
-        axum::serve(
-            listener,
-            router.into_make_service_with_connect_info::<SocketAddr>(),
-        )
-        .with_graceful_shutdown(stopped(stop_rx.clone()))
-        .into_future(),
-    );
-    if let Some(grpc_listener) = grpc_listener {
-        info!(address = %grpc_listener.local_addr()?, "serving gRPC");
-        servers.spawn(
-            axum::serve(
-                grpc_listener,
-                grpc_router.into_make_service_with_connect_info::<SocketAddr>(),
-            )
-            .with_graceful_shutdown(stopped(stop_rx.clone()))
-            .into_future(),
-        );
-    }
+/// The workers, the lease reaper and the WAL checkpointer. Dropping it (if the run future is
+/// dropped) aborts them.
+struct Background {
+    tasks: JoinSet<()>,
+    phase: watch::Sender<Phase>,
+}
 
-    shutdown.await;
-    info!(
-        "shutting down: no new work; running runs get {:?}",
-        config.shutdown_grace()
-    );
-    service.stop_accepting();
-    grpc.health
-        .set_not_serving::<crate::pb::experiments_server::ExperimentsServer<api::grpc::GrpcApi>>()
-        .await;
-    let _ = phase.send(Phase::Draining);
-    let _ = stop.send(true);
-
-    let deadline = tokio::time::Instant::now() + config.shutdown_grace();
-    let drained = tokio::time::timeout_at(deadline, async {
-        while let Some(joined) = tasks.join_next().await {
-            if let Err(error) = joined {
-                warn!(%error, "a worker task failed");
-            }
+impl Background {
+    fn start(service: &Service) -> Self {
+        let mut tasks = JoinSet::new();
+        let (phase, phase_rx) = watch::channel(Phase::Running);
+        for index in 0..service.config().worker_count() {
+            tasks.spawn(worker::run_worker(service.clone(), index, phase_rx.clone()));
         }
-    })
-    .await;
-    if drained.is_err() {
+        tasks.spawn(reap_periodically(service.clone(), phase_rx.clone()));
+        tasks.spawn(checkpoint_periodically(
+            service.store().clone(),
+            phase_rx.clone(),
+        ));
+        Background { tasks, phase }
+    }
+
+    /// Waits for `shutdown`; while running, every task runs until told to stop, so one that ends
+    /// (a panic, or a return) is a death.
+    async fn supervise(&mut self, shutdown: impl Future<Output = ()>) -> Ending {
+        supervise(&mut self.tasks, shutdown).await
+    }
+
+    /// Tells the tasks to stop taking work and waits for the running runs within the grace
+    /// period; then stops the rest and hands them back to the queue.
+    async fn drain(mut self, service: &Service) {
+        let _ = self.phase.send(Phase::Draining);
+        let deadline = tokio::time::Instant::now() + service.config().shutdown_grace();
+        let drained = tokio::time::timeout_at(deadline, async {
+            while let Some(joined) = self.tasks.join_next().await {
+                if let Err(error) = joined {
+                    warn!(%error, "a worker task failed");
+                }
+            }
+        })
+        .await;
+        if drained.is_ok() {
+            return;
+        }
         warn!(
             runs = service.running().len(),
             "grace period over: stopping runs and handing them back to the queue"
         );
         service.running().stop_all(StopReason::Shutdown);
         if tokio::time::timeout(HANDBACK_DEADLINE, async {
-            while tasks.join_next().await.is_some() {}
+            while self.tasks.join_next().await.is_some() {}
         })
         .await
         .is_err()
@@ -208,6 +217,79 @@ pub async fn run(
             warn!("some runs did not stop in time; their leases will expire and they will rerun");
         }
     }
+}
+
+async fn supervise(tasks: &mut JoinSet<()>, shutdown: impl Future<Output = ()>) -> Ending {
+    tokio::select! {
+        _ = shutdown => Ending::Signal,
+        Some(joined) = tasks.join_next() => Ending::TaskDied(match joined {
+            Ok(()) => "a task returned while the server was running".to_owned(),
+            Err(error) if error.is_panic() => format!("a task panicked: {}", panic_message(error.into_panic())),
+            Err(error) => error.to_string(),
+        }),
+    }
+}
+
+fn panic_message(payload: Box<dyn std::any::Any + Send>) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|text| text.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "(no message)".to_owned())
+}
+
+/// Every request gets a span (method, path; never headers, which carry tokens), then the token
+/// check and the rate limit, then its route.
+fn layered(router: axum::Router, guard: &Arc<Guard>) -> axum::Router {
+    router
+        .layer(axum::middleware::from_fn_with_state(
+            guard.clone(),
+            auth::guard,
+        ))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(DefaultMakeSpan::new().level(Level::INFO))
+                .on_request(())
+                .on_response(DefaultOnResponse::new().level(Level::DEBUG)),
+        )
+}
+
+/// Starts serving REST and gRPC on `listener`, and gRPC alone on `grpc_listener`, until `stop`.
+fn serve_all(
+    service: &Service,
+    grpc: &api::GrpcServices,
+    guard: Arc<Guard>,
+    listener: TcpListener,
+    grpc_listener: Option<TcpListener>,
+    stop: watch::Receiver<bool>,
+) -> anyhow::Result<JoinSet<()>> {
+    let config = service.config();
+    let limits = ConnectionLimits::from_config(config);
+    let router = layered(
+        api::rest::router(service.clone())
+            .merge(api::figures::router(service.clone()))
+            .merge(api::dashboard::router())
+            .merge(grpc.router.clone()),
+        &guard,
+    );
+    info!(
+        address = %listener.local_addr()?,
+        workers = config.worker_count(),
+        database = %config.database.display(),
+        "serving REST and gRPC"
+    );
+    let mut servers = JoinSet::new();
+    servers.spawn(serve::serve(listener, router, limits, stop.clone()));
+    if let Some(grpc_listener) = grpc_listener {
+        info!(address = %grpc_listener.local_addr()?, "serving gRPC");
+        let grpc_router = layered(grpc.router.clone(), &guard);
+        servers.spawn(serve::serve(grpc_listener, grpc_router, limits, stop));
+    }
+    Ok(servers)
+}
+
+/// Waits a little for open connections to finish after `stop`.
+async fn close_servers(mut servers: JoinSet<()>) {
     if tokio::time::timeout(HANDBACK_DEADLINE, async {
         while servers.join_next().await.is_some() {}
     })
@@ -216,11 +298,6 @@ pub async fn run(
     {
         warn!("some connections were still open at the deadline");
     }
-    drop(tasks);
-    drop(servers);
-    store.close().await;
-    info!("stopped");
-    Ok(())
 }
 
 /// Returns expired leases to the queue every `reap_interval` until shutdown.
@@ -282,5 +359,35 @@ pub async fn shutdown_signal() {
     tokio::select! {
         _ = interrupt => {}
         _ = terminate => {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_task_that_dies_ends_supervision_with_its_cause() {
+        let mut tasks = JoinSet::new();
+        tasks.spawn(std::future::pending::<()>());
+        tasks.spawn(async { panic!("cannot convert float seconds to Duration") });
+        let ending = supervise(&mut tasks, std::future::pending::<()>()).await;
+        assert_eq!(
+            ending,
+            Ending::TaskDied(
+                "a task panicked: cannot convert float seconds to Duration".to_owned()
+            )
+        );
+        let mut tasks = JoinSet::new();
+        tasks.spawn(async {});
+        let ending = supervise(&mut tasks, std::future::pending::<()>()).await;
+        assert!(matches!(ending, Ending::TaskDied(cause) if cause.contains("returned")));
+    }
+
+    #[tokio::test]
+    async fn the_shutdown_signal_ends_supervision_while_tasks_run() {
+        let mut tasks = JoinSet::new();
+        tasks.spawn(std::future::pending::<()>());
+        assert_eq!(supervise(&mut tasks, async {}).await, Ending::Signal);
     }
 }

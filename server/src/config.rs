@@ -109,6 +109,44 @@ pub struct Config {
     #[arg(long, env = "ROVLAB_RATE_LIMIT_BURST", default_value_t = 100)]
     pub rate_limit_burst: u32,
 
+    /// Most open client connections (REST and gRPC together, per listener); beyond it new
+    /// connections wait in the listen backlog until one closes.
+    #[arg(long, env = "ROVLAB_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+
+    /// Most open `GET /v1/runs/{id}/events` streams; beyond it the route answers 503 with
+    /// Retry-After.
+    #[arg(long, env = "ROVLAB_MAX_EVENT_STREAMS", default_value_t = 256)]
+    pub max_event_streams: usize,
+
+    /// Time an HTTP/1 client has to send a request's headers (s).
+    #[arg(
+        long,
+        env = "ROVLAB_HEADER_READ_TIMEOUT_SECONDS",
+        default_value_t = 10.0
+    )]
+    pub header_read_timeout_seconds: f64,
+
+    /// A connection on which no byte moves either way for this long is closed (s).
+    #[arg(long, env = "ROVLAB_IDLE_TIMEOUT_SECONDS", default_value_t = 90.0)]
+    pub idle_timeout_seconds: f64,
+
+    /// How often HTTP/2 connections are pinged (s).
+    #[arg(
+        long,
+        env = "ROVLAB_HTTP2_KEEPALIVE_INTERVAL_SECONDS",
+        default_value_t = 20.0
+    )]
+    pub http2_keepalive_interval_seconds: f64,
+
+    /// An HTTP/2 connection whose ping is not answered within this is closed (s).
+    #[arg(
+        long,
+        env = "ROVLAB_HTTP2_KEEPALIVE_TIMEOUT_SECONDS",
+        default_value_t = 10.0
+    )]
+    pub http2_keepalive_timeout_seconds: f64,
+
     /// Largest gRPC message the server decodes or sends (bytes); over it the call fails with
     /// OUT_OF_RANGE.
     #[arg(long, env = "ROVLAB_MAX_GRPC_MESSAGE_BYTES", default_value_t = 16 << 20)]
@@ -149,6 +187,7 @@ const LEASE_RANGE: DurationRange = (0.1, DAY_S);
 const REAP_INTERVAL_RANGE: DurationRange = (0.01, DAY_S);
 const RUN_TIMEOUT_RANGE: DurationRange = (0.01, 7.0 * DAY_S);
 const SHUTDOWN_GRACE_RANGE: DurationRange = (0.0, DAY_S);
+const CONNECTION_TIMEOUT_RANGE: DurationRange = (0.05, DAY_S);
 
 fn check_duration(flag: &str, value: f64, (low, high): DurationRange) -> Result<(), String> {
     if value.is_finite() && (low..=high).contains(&value) {
@@ -200,6 +239,12 @@ impl Config {
         if self.rate_limit_burst == 0 {
             return Err("--rate-limit-burst must be at least 1".into());
         }
+        if self.max_connections == 0 {
+            return Err("--max-connections must be at least 1".into());
+        }
+        if self.max_event_streams == 0 {
+            return Err("--max-event-streams must be at least 1".into());
+        }
         if self.max_grpc_message_bytes < 1024 {
             return Err("--max-grpc-message-bytes must be at least 1024".into());
         }
@@ -208,8 +253,28 @@ impl Config {
 
     /// Every duration setting with its flag and accepted range (s). The bounds keep each one a
     /// valid `Duration` (and a lease's third a valid timer period) with room to spare.
-    fn durations(&self) -> [(&'static str, f64, DurationRange); 4] {
+    fn durations(&self) -> [(&'static str, f64, DurationRange); 8] {
         [
+            (
+                "header-read-timeout-seconds",
+                self.header_read_timeout_seconds,
+                CONNECTION_TIMEOUT_RANGE,
+            ),
+            (
+                "idle-timeout-seconds",
+                self.idle_timeout_seconds,
+                CONNECTION_TIMEOUT_RANGE,
+            ),
+            (
+                "http2-keepalive-interval-seconds",
+                self.http2_keepalive_interval_seconds,
+                CONNECTION_TIMEOUT_RANGE,
+            ),
+            (
+                "http2-keepalive-timeout-seconds",
+                self.http2_keepalive_timeout_seconds,
+                CONNECTION_TIMEOUT_RANGE,
+            ),
             ("lease-seconds", self.lease_seconds, LEASE_RANGE),
             (
                 "reap-interval-seconds",
@@ -255,6 +320,22 @@ impl Config {
     pub fn shutdown_grace(&self) -> Duration {
         Duration::from_secs_f64(self.shutdown_grace_seconds)
     }
+
+    pub fn header_read_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.header_read_timeout_seconds)
+    }
+
+    pub fn idle_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.idle_timeout_seconds)
+    }
+
+    pub fn http2_keepalive_interval(&self) -> Duration {
+        Duration::from_secs_f64(self.http2_keepalive_interval_seconds)
+    }
+
+    pub fn http2_keepalive_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.http2_keepalive_timeout_seconds)
+    }
 }
 
 #[cfg(test)]
@@ -264,6 +345,10 @@ mod tests {
     #[test]
     fn every_duration_out_of_range_is_refused_naming_its_flag() {
         let flags = [
+            "--header-read-timeout-seconds",
+            "--idle-timeout-seconds",
+            "--http2-keepalive-interval-seconds",
+            "--http2-keepalive-timeout-seconds",
             "--lease-seconds",
             "--reap-interval-seconds",
             "--run-timeout-seconds",

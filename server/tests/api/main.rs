@@ -1,6 +1,7 @@
 //! Integration tests of the whole server (one binary, so the workspace links once).
 
 mod auth;
+mod connections;
 mod durability;
 mod experiments;
 mod figures;
