@@ -425,3 +425,32 @@ async fn bad_query_parameters_are_named() {
     );
     app.stop().await;
 }
+
+#[tokio::test]
+async fn an_error_inside_the_controller_names_the_field_not_the_controller() {
+    let app = spawn_app().await;
+    for (patch, field) in [
+        (
+            json!({"controller": {"kp": "lots"}}),
+            "scenario.controller.kp",
+        ),
+        (
+            json!({"controller": {"kp": [1.0, 2.0, 3.0]}}),
+            "scenario.controller.kp",
+        ),
+    ] {
+        let response = app
+            .post_json("/v1/runs", &json!({"scenario": scenario_with(patch)}))
+            .await;
+        assert_problem(response, 422, field).await;
+    }
+    let mut grpc = app.grpc().await;
+    let result = grpc
+        .submit_run(pb::SubmitRunRequest {
+            scenario_json: scenario_with(json!({"controller": {"kp": "lots"}})).to_string(),
+            ..Default::default()
+        })
+        .await;
+    assert_invalid_argument(result, "scenario_json.controller.kp");
+    app.stop().await;
+}

@@ -397,16 +397,59 @@ impl Scenario {
 /// Parse and validate scenario JSON. Errors name the JSON path of the offending field.
 pub fn parse_scenario(json: &str) -> Result<Scenario, SpecError> {
     let deserializer = &mut serde_json::Deserializer::from_str(json);
-    let scenario: Scenario = serde_path_to_error::deserialize(deserializer).map_err(path_error)?;
+    let scenario: Scenario = serde_path_to_error::deserialize(deserializer).map_err(|error| {
+        let error = path_error(error);
+        match serde_json::from_str::<Value>(json) {
+            Ok(value) => within_tagged(&value, error),
+            Err(_) => error,
+        }
+    })?;
     scenario.validate()?;
     Ok(scenario)
 }
 
 /// [`parse_scenario`] for an already parsed JSON value.
 pub fn scenario_from_value(value: Value) -> Result<Scenario, SpecError> {
-    let scenario: Scenario = serde_path_to_error::deserialize(value).map_err(path_error)?;
+    let scenario: Scenario = match serde_path_to_error::deserialize(&value) {
+        Ok(scenario) => scenario,
+        Err(error) => return Err(within_tagged(&value, path_error(error))),
+    };
     scenario.validate()?;
     Ok(scenario)
+}
+
+/// serde reports any error inside an internally tagged enum at the enum (`controller: invalid
+/// type ...`), because it buffers the object before it knows the variant. For the controller,
+/// deserialize the tag first and then its variant with the path tracked, so the error names the
+/// field (`controller.kp`).
+fn within_tagged(scenario: &Value, error: SpecError) -> SpecError {
+    if error.field != "controller" {
+        return error;
+    }
+    let Some(Value::Object(controller)) = scenario.get("controller") else {
+        return error;
+    };
+    let mut settings = controller.clone();
+    let Some(Value::String(kind)) = settings.remove("type") else {
+        return error;
+    };
+    let settings = Value::Object(settings);
+    let inner = match kind.as_str() {
+        "pid" => variant_error::<PidSettings>(settings),
+        "mf_hosmc" => variant_error::<SlidingModeSettings>(settings),
+        "mpc" => variant_error::<MpcSettings>(settings),
+        "ampc" => variant_error::<AdaptiveMpcSettings>(settings),
+        "open_loop" => variant_error::<OpenLoopSettings>(settings),
+        _ => None,
+    };
+    inner.map_or(error, |inner| inner.within("controller"))
+}
+
+/// The error of deserializing `value` as `T`, naming the path inside it.
+fn variant_error<T: serde::de::DeserializeOwned>(value: Value) -> Option<SpecError> {
+    serde_path_to_error::deserialize::<_, T>(value)
+        .err()
+        .map(path_error)
 }
 
 fn path_error<E: std::fmt::Display>(error: serde_path_to_error::Error<E>) -> SpecError {
@@ -442,5 +485,70 @@ pub fn merge_patch(target: &mut Value, patch: &Value) {
             }
         }
         other => *target = other.clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn paper_pid_with(patch: Value) -> Value {
+        let mut value = serde_json::to_value(
+            crate::experiment::presets::paper("pid", crate::experiment::presets::Variant::Text)
+                .unwrap(),
+        )
+        .unwrap();
+        merge_patch(&mut value, &patch);
+        value
+    }
+
+    #[test]
+    fn an_error_inside_the_controller_names_the_field() {
+        let cases = [
+            (
+                serde_json::json!({"controller": {"kp": "lots"}}),
+                "controller.kp",
+            ),
+            (
+                serde_json::json!({"controller": {"kp": [1.0, 2.0, 3.0]}}),
+                "controller.kp",
+            ),
+            (
+                serde_json::json!({"controller": {"ki": [1.0, 2.0, 3.0, "x"]}}),
+                "controller.ki[3]",
+            ),
+            (
+                serde_json::json!({"controller": {"kd": null}}),
+                "controller.kd",
+            ),
+            (
+                serde_json::json!({"controller": {"gain": 1.0}}),
+                "controller.gain",
+            ),
+            (
+                serde_json::json!({"controller": {"type": "bang_bang"}}),
+                "controller.type",
+            ),
+        ];
+        for (patch, field) in cases {
+            let value = paper_pid_with(patch.clone());
+            let from_value = scenario_from_value(value.clone()).unwrap_err();
+            assert_eq!(from_value.field, field, "{patch}: {from_value}");
+            let from_text = parse_scenario(&value.to_string()).unwrap_err();
+            assert_eq!(from_text.field, field, "{patch}: {from_text}");
+        }
+        let wrong_length = scenario_from_value(paper_pid_with(
+            serde_json::json!({"controller": {"kp": [1.0, 2.0, 3.0]}}),
+        ))
+        .unwrap_err();
+        assert!(wrong_length.rule.contains("length"), "{wrong_length}");
+    }
+
+    #[test]
+    fn a_missing_controller_field_is_named_inside_the_controller() {
+        let mut value = paper_pid_with(serde_json::json!({}));
+        value["controller"].as_object_mut().unwrap().remove("kp");
+        let error = scenario_from_value(value).unwrap_err();
+        assert_eq!(error.field, "controller.kp", "{error}");
     }
 }
