@@ -235,3 +235,84 @@ fn ampc_has_table_1s_order_of_errors() {
         assert!(metrics.paper_units[*row] > mpc.paper_units[*row], "{row}");
     }
 }
+
+/// The README's reproduced Table 1 (`ours (printed)` cells) and its onset sentence say what
+/// `rovlab-sim table --variant authors --units paper` prints, and docs/MODEL.md's onset too.
+#[test]
+fn the_readme_table_is_what_the_table_command_prints() {
+    use rovlab_sim::experiment::table::{Units, comparison_table};
+    let controllers = ["pid", "mf_hosmc", "mf_hosmc_aw", "mpc", "ampc"];
+    let suite = presets::suite("paper", Some("authors")).unwrap();
+    assert_eq!(suite.len(), controllers.len());
+    let mut columns = Vec::new();
+    for ((label, scenario), controller) in suite.iter().zip(controllers) {
+        let preset = presets::preset("paper", Some(controller), Some("authors")).unwrap();
+        assert_eq!(*scenario, preset, "{label} is the {controller} preset");
+        columns.push((label.clone(), &authors_run(controller).metrics));
+    }
+    let printed = markdown_rows(&comparison_table(&columns, Units::Paper).to_markdown());
+
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+    let readme = std::fs::read_to_string(format!("{root}/README.md")).unwrap();
+    let command = "`rovlab-sim table --variant authors --units paper`";
+    let block: Vec<&str> = readme[readme.find(command).expect("the command in the README")..]
+        .lines()
+        .skip_while(|line| !line.starts_with('|'))
+        .take_while(|line| line.starts_with('|'))
+        .collect();
+    let documented = markdown_rows(&block.join("\n"));
+    assert!(documented.len() >= 13, "{block:?}");
+    assert_eq!(documented[0].1, printed[0].1, "the column heads");
+    for (label, cells) in &documented[1..] {
+        let (_, ours) = printed
+            .iter()
+            .find(|(printed_label, _)| printed_label == label)
+            .unwrap_or_else(|| panic!("the command prints no row {label:?}"));
+        let ours_in_readme: Vec<&str> = cells
+            .iter()
+            .map(|cell| cell.split(" (").next().unwrap())
+            .collect();
+        assert_eq!(ours_in_readme, *ours, "row {label:?}");
+    }
+
+    let onset_cell = &printed
+        .iter()
+        .find(|(label, _)| label == "unstable onset (s)")
+        .expect("an onset row")
+        .1[1];
+    let onset: f64 = onset_cell.parse().unwrap();
+    let model = std::fs::read_to_string(format!("{root}/docs/MODEL.md")).unwrap();
+    for (document, text) in [("README.md", &readme), ("docs/MODEL.md", &model)] {
+        let stated = text
+            .split("onset ")
+            .skip(1)
+            .filter_map(|rest| rest.split(" s").next()?.parse::<f64>().ok())
+            .collect::<Vec<_>>();
+        assert!(!stated.is_empty(), "{document} states the onset");
+        for value in stated {
+            assert!(
+                (value - onset).abs() < 0.006,
+                "{document} says onset {value} s, the command prints {onset_cell}"
+            );
+        }
+    }
+}
+
+/// A Markdown table's rows as (label, cells), the separator row left out.
+fn markdown_rows(table: &str) -> Vec<(String, Vec<String>)> {
+    table
+        .lines()
+        .filter(|line| line.starts_with('|') && !line.starts_with("|---"))
+        .map(|line| {
+            // Labels such as `max \|e_x\| (m)` escape their bars.
+            let line = line.replace("\\|", "\u{1}");
+            let mut cells = line
+                .trim()
+                .trim_matches('|')
+                .split('|')
+                .map(|cell| cell.trim().replace('\u{1}', "|"));
+            let label = cells.next().unwrap_or_default();
+            (label, cells.collect())
+        })
+        .collect()
+}
