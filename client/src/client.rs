@@ -2,7 +2,10 @@
 
 use std::time::Duration;
 
-use tonic::transport::{Channel, Endpoint};
+use tonic::metadata::MetadataValue;
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
 use crate::error::{ClientError, chain, one_line};
 use crate::pb;
@@ -102,11 +105,50 @@ pub fn outcome_name(outcome: pb::RunOutcome) -> &'static str {
     }
 }
 
+/// How to reach and authenticate to a server, beyond its address.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ConnectOptions {
+    /// An API token, sent as `Authorization: Bearer <token>` with every call.
+    pub token: Option<String>,
+    /// PEM certificates to trust for `https://` servers, in addition to the WebPKI roots.
+    pub ca_certificate_pem: Option<Vec<u8>>,
+}
+
+/// Adds `authorization: Bearer <token>` to every gRPC call when a token is given.
+#[derive(Clone)]
+pub struct Bearer(Option<MetadataValue<tonic::metadata::Ascii>>);
+
+impl std::fmt::Debug for Bearer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() {
+            "Bearer([redacted])"
+        } else {
+            "Bearer(none)"
+        })
+    }
+}
+
+impl Interceptor for Bearer {
+    fn call(
+        &mut self,
+        mut request: tonic::Request<()>,
+    ) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            request
+                .metadata_mut()
+                .insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+type Grpc = ExperimentsClient<InterceptedService<Channel, Bearer>>;
+
 /// A connection to one rovlab server. Cheap to clone; clones share the connection.
 #[derive(Debug, Clone)]
 pub struct Client {
     server: String,
-    grpc: ExperimentsClient<Channel>,
+    grpc: Grpc,
     http: reqwest::Client,
 }
 
@@ -137,26 +179,62 @@ pub fn normalise_server(address: &str) -> String {
 }
 
 impl Client {
-    /// Connects to the server at `address` (`http://host:port`, or `host:port`).
+    /// Connects to the server at `address` (`http://host:port`, `https://host:port`, or
+    /// `host:port`).
     pub async fn connect(address: &str) -> Result<Self, ClientError> {
+        Self::connect_with(address, &ConnectOptions::default()).await
+    }
+
+    /// [`Client::connect`] with a token and trusted certificates. `https://` speaks TLS
+    /// (rustls, WebPKI roots plus `ca_certificate_pem`); a server that does not answer in TLS
+    /// is an error saying so, never a fallback to plaintext.
+    pub async fn connect_with(
+        address: &str,
+        options: &ConnectOptions,
+    ) -> Result<Self, ClientError> {
         let server = normalise_server(address);
-        let endpoint = Endpoint::from_shared(server.clone())
-            .map_err(|error| ClientError::InvalidAddress {
-                address: address.to_owned(),
-                reason: chain(&error),
-            })?
+        let invalid = |reason: String| ClientError::InvalidAddress {
+            address: address.to_owned(),
+            reason,
+        };
+        let tls = server.starts_with("https://");
+        if !tls && !server.starts_with("http://") {
+            return Err(invalid("the scheme must be http:// or https://".into()));
+        }
+        let bearer = bearer_header(options.token.as_deref())?;
+        let mut endpoint = Endpoint::from_shared(server.clone())
+            .map_err(|error| invalid(chain(&error)))?
             .connect_timeout(CONNECT_TIMEOUT);
-        let channel = endpoint
-            .connect()
-            .await
-            .map_err(|error| ClientError::unavailable(&server, &error))?;
-        let http = reqwest::Client::builder()
-            .connect_timeout(CONNECT_TIMEOUT)
-            .build()
-            .map_err(|error| ClientError::Protocol(chain(&error)))?;
+        if tls {
+            let mut config = ClientTlsConfig::new().with_webpki_roots();
+            if let Some(pem) = &options.ca_certificate_pem {
+                config = config.ca_certificate(Certificate::from_pem(pem));
+            }
+            endpoint = endpoint
+                .tls_config(config)
+                .map_err(|error| invalid(chain(&error)))?;
+        }
+        let channel = endpoint.connect().await.map_err(|error| {
+            let reason = chain(&error);
+            // Only a connection that was made and then failed its handshake is a TLS problem.
+            if tls && !reason.contains("tcp connect") {
+                ClientError::Tls {
+                    server: server.clone(),
+                    reason,
+                }
+            } else {
+                ClientError::unavailable(&server, &error)
+            }
+        })?;
+        let http = http_client(&bearer, options)?;
+        let interceptor = Bearer(
+            bearer
+                .as_ref()
+                .map(|value| MetadataValue::try_from(value.as_str()).expect("checked ASCII")),
+        );
         Ok(Client {
             server,
-            grpc: ExperimentsClient::new(channel),
+            grpc: ExperimentsClient::with_interceptor(channel, interceptor),
             http,
         })
     }
@@ -310,6 +388,28 @@ impl Client {
         Ok(response.map_err(|status| self.status(status))?.into_inner())
     }
 
+    /// Experiments, newest first, following the pages until `limit` experiments.
+    pub async fn list_experiments(&self, limit: usize) -> Result<Vec<pb::Experiment>, ClientError> {
+        let mut experiments = Vec::new();
+        let mut page_token = String::new();
+        while experiments.len() < limit {
+            let request = pb::ListExperimentsRequest {
+                page_size: (limit - experiments.len()).min(100) as u32,
+                page_token: page_token.clone(),
+            };
+            let response = self.grpc.clone().list_experiments(request).await;
+            let page = response.map_err(|status| self.status(status))?.into_inner();
+            let empty_page = page.experiments.is_empty();
+            experiments.extend(page.experiments);
+            if page.next_page_token.is_empty() || empty_page {
+                break;
+            }
+            page_token = page.next_page_token;
+        }
+        experiments.truncate(limit);
+        Ok(experiments)
+    }
+
     pub async fn experiment(&self, id: &str) -> Result<pb::Experiment, ClientError> {
         let request = pb::GetExperimentRequest { id: id.to_owned() };
         let response = self.grpc.clone().get_experiment(request).await;
@@ -378,6 +478,7 @@ impl Client {
         Err(match status.as_u16() {
             404 => ClientError::NotFound(detail),
             400 | 422 => ClientError::InvalidArgument(detail),
+            401 | 403 => ClientError::Unauthorized(detail),
             429 => ClientError::ResourceExhausted(detail),
             code => ClientError::Server {
                 code: code.to_string(),
@@ -385,6 +486,48 @@ impl Client {
             },
         })
     }
+}
+
+/// `Bearer <token>`, checked to be a valid header value.
+fn bearer_header(token: Option<&str>) -> Result<Option<String>, ClientError> {
+    let Some(token) = token.map(str::trim).filter(|token| !token.is_empty()) else {
+        return Ok(None);
+    };
+    if !token.chars().all(|c| c.is_ascii_graphic()) {
+        return Err(ClientError::InvalidToken(
+            "a token is printable ASCII without spaces".into(),
+        ));
+    }
+    Ok(Some(format!("Bearer {token}")))
+}
+
+/// The REST client (figures): the same token, TLS with the same roots, no plaintext fallback.
+fn http_client(
+    bearer: &Option<String>,
+    options: &ConnectOptions,
+) -> Result<reqwest::Client, ClientError> {
+    let mut builder = reqwest::Client::builder()
+        .connect_timeout(CONNECT_TIMEOUT)
+        .https_only(false)
+        .use_rustls_tls();
+    if let Some(bearer) = bearer {
+        let mut headers = reqwest::header::HeaderMap::new();
+        let mut value = reqwest::header::HeaderValue::from_str(bearer)
+            .map_err(|error| ClientError::InvalidToken(error.to_string()))?;
+        value.set_sensitive(true);
+        headers.insert(reqwest::header::AUTHORIZATION, value);
+        builder = builder.default_headers(headers);
+    }
+    if let Some(pem) = &options.ca_certificate_pem {
+        for certificate in reqwest::Certificate::from_pem_bundle(pem)
+            .map_err(|error| ClientError::InvalidCertificate(chain(&error)))?
+        {
+            builder = builder.add_root_certificate(certificate);
+        }
+    }
+    builder
+        .build()
+        .map_err(|error| ClientError::Protocol(chain(&error)))
 }
 
 /// The `detail` (or `title`) of an `application/problem+json` body.

@@ -13,6 +13,20 @@ pub enum ClientError {
         "cannot reach the rovlab server at {server}: {reason} (start it with `rovlab-server`, or set --server / ROVLAB_SERVER)"
     )]
     Unavailable { server: String, reason: String },
+    /// An `https://` server did not complete a TLS handshake (it may speak plain HTTP).
+    #[error(
+        "cannot open a TLS connection to {server}: {reason} (if the server serves plain HTTP, use http://; for a private CA give --ca-cert)"
+    )]
+    Tls { server: String, reason: String },
+    /// The API token cannot be sent.
+    #[error("invalid API token: {0}")]
+    InvalidToken(String),
+    /// The `--ca-cert` file holds no usable certificate.
+    #[error("invalid CA certificate: {0}")]
+    InvalidCertificate(String),
+    /// The server refused the call: no token, or a token it does not know.
+    #[error("{0} (give the API token with --token or ROVLAB_TOKEN)")]
+    Unauthorized(String),
     /// The run, experiment or figure does not exist.
     #[error("{0}")]
     NotFound(String),
@@ -41,6 +55,9 @@ impl ClientError {
                 ClientError::InvalidArgument(message)
             }
             tonic::Code::ResourceExhausted => ClientError::ResourceExhausted(message),
+            tonic::Code::Unauthenticated | tonic::Code::PermissionDenied => {
+                ClientError::Unauthorized(message)
+            }
             tonic::Code::Unavailable => ClientError::Unavailable {
                 server: server.to_owned(),
                 reason: reason_of(&status, &message),

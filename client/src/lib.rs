@@ -33,8 +33,8 @@ pub mod pb {
 }
 
 pub use client::{
-    Client, Comparison, DEFAULT_SERVER, FigureOf, RunEvents, RunFilter, TraceQuery, Units,
-    is_terminal, normalise_server, outcome_name, status_name,
+    Client, Comparison, ConnectOptions, DEFAULT_SERVER, FigureOf, RunEvents, RunFilter, TraceQuery,
+    Units, is_terminal, normalise_server, outcome_name, status_name,
 };
 pub use error::ClientError;
 pub use table::{TableFormat, format_table};

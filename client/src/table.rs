@@ -43,6 +43,15 @@ fn cell(value: f64) -> String {
     }
 }
 
+/// A cell of `metric`: `unstable` reads `yes`/`no` as in the server's table.
+fn metric_cell(metric: &str, value: f64) -> String {
+    if metric == "unstable" && !value.is_nan() {
+        if value != 0.0 { "yes" } else { "no" }.to_owned()
+    } else {
+        cell(value)
+    }
+}
+
 fn markdown(table: &pb::ComparisonTable) -> String {
     let mut out = String::new();
     out.push_str("| metric |");
@@ -60,7 +69,7 @@ fn markdown(table: &pb::ComparisonTable) -> String {
         };
         out.push_str(&format!("| {} |", name.replace('|', "\\|")));
         for value in &row.values {
-            out.push_str(&format!(" {} |", cell(*value)));
+            out.push_str(&format!(" {} |", metric_cell(&row.metric, *value)));
         }
         out.push('\n');
     }
@@ -143,6 +152,18 @@ mod tests {
         assert!(text.starts_with("| metric | PID | MF-HOSMC |\n|---|---:|---:|\n"));
         assert!(text.contains("| RMSE x (m) | 3.525 | 0.235 |"));
         assert!(text.contains("| mpc_solve_seconds_p99 | — | 1.500e-4 |"));
+    }
+
+    #[test]
+    fn the_unstable_row_reads_yes_or_no_as_on_the_server() {
+        let mut table = two_runs();
+        table.rows.push(pb::TableRow {
+            metric: "unstable".into(),
+            values: vec![0.0, 1.0],
+            label: "Unstable?".into(),
+        });
+        let text = format_table(&table, TableFormat::Md);
+        assert!(text.contains("| Unstable? | no | yes |"), "{text}");
     }
 
     #[test]

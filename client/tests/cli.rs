@@ -58,6 +58,11 @@ impl Drop for TestServer {
 
 /// The real server on a free port with a temporary database and two workers.
 fn spawn_server() -> TestServer {
+    spawn_server_with(&[])
+}
+
+/// [`spawn_server`] with more arguments.
+fn spawn_server_with(extra: &[&str]) -> TestServer {
     let directory = tempfile::tempdir().expect("a temporary directory");
     let address = free_address();
     let mut command = Command::new(server_binary());
@@ -72,6 +77,7 @@ fn spawn_server() -> TestServer {
         .arg("--database")
         .arg(directory.path().join("rovlab.db"))
         .args(["--workers", "2"])
+        .args(extra)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -414,4 +420,92 @@ fn the_server_flag_overrides_the_environment() {
         .unwrap();
     let line = failed_with_one_line(output);
     assert!(line.contains(&down), "{line}");
+}
+
+const TOKEN: &str = "cli-test-token-0123456789";
+
+#[test]
+fn the_token_is_sent_from_the_flag_or_the_environment() {
+    let server = spawn_server_with(&["--api-tokens", TOKEN]);
+    let submit = ["submit", "--preset", "paper", "--controller", "pid"];
+    let refused = failed_with_one_line(rovlab(&server, &submit));
+    assert!(refused.contains("--token"), "{refused}");
+
+    let mut with_flag = vec!["--token", TOKEN];
+    with_flag.extend(submit);
+    let id = succeeded(rovlab(&server, &with_flag));
+    assert!(id.trim().starts_with("run"), "{id}");
+
+    let from_environment = Command::new(env!("CARGO_BIN_EXE_rovlab"))
+        .env("ROVLAB_SERVER", &server.url)
+        .env("ROVLAB_TOKEN", TOKEN)
+        .args(submit)
+        .stdin(Stdio::null())
+        .output()
+        .expect("rovlab runs");
+    succeeded(from_environment);
+
+    let wrong = failed_with_one_line(rovlab(
+        &server,
+        &["--token", "not-the-token-at-all", "cancel", id.trim()],
+    ));
+    assert!(wrong.contains("not one of this server's"), "{wrong}");
+}
+
+#[test]
+fn https_against_a_plaintext_server_fails_saying_tls_and_sends_nothing_in_the_clear() {
+    let server = spawn_server();
+    let https = server.url.replace("http://", "https://");
+    let message = failed_with_one_line(rovlab_at(&https, &["runs"]));
+    assert!(message.contains("TLS"), "{message}");
+    assert!(message.contains("http://"), "{message}");
+}
+
+#[test]
+fn an_error_inside_the_controller_names_the_field() {
+    let server = spawn_server();
+    let mut scenario: serde_json::Value = serde_json::from_str(&succeeded(rovlab(
+        &server,
+        &["show", &finished_pid_run(&server), "--scenario"],
+    )))
+    .unwrap();
+    scenario["controller"]["kp"] = serde_json::json!("lots");
+    let directory = tempfile::tempdir().unwrap();
+    let file = directory.path().join("bad.json");
+    std::fs::write(&file, scenario.to_string()).unwrap();
+    let message = failed_with_one_line(rovlab(&server, &["submit", file.to_str().unwrap()]));
+    assert!(message.contains("controller.kp"), "{message}");
+}
+
+#[test]
+fn an_experiment_file_is_submitted_listed_and_refused_by_submit() {
+    let server = spawn_server();
+    let directory = tempfile::tempdir().unwrap();
+    let file = directory.path().join("sweep.json");
+    std::fs::write(
+        &file,
+        r#"{"preset": "paper", "controller": "pid", "name": "heave gains",
+            "sweep": {"parameters": [{"path": "/controller/kp/2", "values": [250, 500]}]}}"#,
+    )
+    .unwrap();
+    let path = file.to_str().unwrap();
+    let refused = failed_with_one_line(rovlab(&server, &["submit", path]));
+    assert!(refused.contains("submit-experiment"), "{refused}");
+
+    let id = succeeded(rovlab(&server, &["submit-experiment", path]));
+    let id = id.trim();
+    assert!(id.starts_with("exp"), "{id}");
+    let listed = succeeded(rovlab(&server, &["experiments"]));
+    assert!(listed.starts_with("ID"), "{listed}");
+    let row = listed
+        .lines()
+        .find(|line| line.contains(id))
+        .expect("listed");
+    assert!(row.contains("heave gains") && row.contains(" 2 "), "{row}");
+
+    let table = succeeded(rovlab(
+        &server,
+        &["submit-experiment", path, "--watch", "--name", "again"],
+    ));
+    assert!(table.contains("| Unstable? | no | no |"), "{table}");
 }

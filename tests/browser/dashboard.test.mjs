@@ -1,12 +1,12 @@
 // End-to-end test of the dashboard at GET /: the real rovlab-server on a free port with a fresh
 // database, driven in Debian's headless Chromium by playwright-core (no browser download).
 //
-// Environment: ROVLAB_SERVER_BIN (default target/debug/rovlab-server), CHROMIUM (default
-// /usr/bin/chromium), ROVLAB_SCREENSHOT (default target/dashboard.png).
+// Environment: ROVLAB_SERVER_BIN (default debug/rovlab-server in cargo's target directory),
+// CHROMIUM (default /usr/bin/chromium), ROVLAB_SCREENSHOT (default dashboard.png there).
 
 import { test, before, after } from "node:test";
 import assert from "node:assert/strict";
-import { spawn } from "node:child_process";
+import { execFileSync, spawn } from "node:child_process";
 import { mkdtempSync, rmSync, mkdirSync, openSync, readFileSync } from "node:fs";
 import { createServer } from "node:net";
 import { tmpdir } from "node:os";
@@ -15,9 +15,13 @@ import { fileURLToPath } from "node:url";
 import { chromium } from "playwright-core";
 
 const root = resolve(dirname(fileURLToPath(import.meta.url)), "../..");
-const serverBin = process.env.ROVLAB_SERVER_BIN || join(root, "target/debug/rovlab-server");
+// Cargo's target directory as `cargo metadata` resolves it (CARGO_TARGET_DIR, config, ./target).
+const targetDir = () =>
+  JSON.parse(execFileSync("cargo", ["metadata", "--format-version", "1", "--no-deps"], { cwd: root }))
+    .target_directory;
+const serverBin = process.env.ROVLAB_SERVER_BIN || join(targetDir(), "debug/rovlab-server");
 const chromiumPath = process.env.CHROMIUM || "/usr/bin/chromium";
-const screenshotPath = process.env.ROVLAB_SCREENSHOT || join(root, "target/dashboard.png");
+const screenshotPath = process.env.ROVLAB_SCREENSHOT || join(targetDir(), "dashboard.png");
 
 /** The paper suite's runs take about a second each here; allow for a busy 2-core machine. */
 const SUITE_TIMEOUT_MS = 180_000;

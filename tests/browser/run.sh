@@ -3,7 +3,8 @@
 #   tests/browser/run.sh
 # Installs what is missing (Debian's chromium with apt-get, playwright-core from the npm
 # registry with `npm ci`; no browser is downloaded), builds the server, runs the test with
-# node's test runner. The screenshot is saved to target/dashboard.png. Exits non-zero on failure.
+# node's test runner. The screenshot is saved to the target directory's dashboard.png. Exits
+# non-zero on failure.
 set -euo pipefail
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -32,11 +33,13 @@ if [ ! -f node_modules/playwright-core/package.json ] \
   PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 npm ci --no-audit --no-fund --loglevel=error
 fi
 
+target="$("$root/scripts/target-dir")"
 if [ -z "${ROVLAB_SERVER_BIN:-}" ]; then
   # A no-op when the binary is up to date.
   (cd "$root" && cargo build -p rovlab-server --bin rovlab-server)
-  export ROVLAB_SERVER_BIN="$root/target/debug/rovlab-server"
+  export ROVLAB_SERVER_BIN="$target/debug/rovlab-server"
 fi
+export ROVLAB_SCREENSHOT="${ROVLAB_SCREENSHOT:-$target/dashboard.png}"
 
 node --test --test-reporter=spec "$here/dashboard.test.mjs"
-echo "screenshot: ${ROVLAB_SCREENSHOT:-$root/target/dashboard.png}" >&2
+echo "screenshot: $ROVLAB_SCREENSHOT" >&2

@@ -3,9 +3,10 @@
 # the built debug server with --max-queue 16. Fails on any 5xx, lost run, or 429 without
 # Retry-After (see server/examples/load.rs). The 60 s release figures in docs/RELIABILITY.md:
 #   cargo build --release -p rovlab-server --bin rovlab-server --example load
-#   target/release/examples/load --seconds 60 --server target/release/rovlab-server
+#   "$(scripts/target-dir)"/release/examples/load --seconds 60 --server "$(scripts/target-dir)"/release/rovlab-server
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+TARGET=$(scripts/target-dir)
 cargo build -p rovlab-server --bin rovlab-server --example load
-timeout --kill-after=10 300 target/debug/examples/load --seconds "${LOAD_SECONDS:-10}" \
-  --server target/debug/rovlab-server
+timeout --kill-after=10 300 "$TARGET/debug/examples/load" --seconds "${LOAD_SECONDS:-10}" \
+  --server "$TARGET/debug/rovlab-server"

@@ -6,6 +6,7 @@ Needs: `pip install -r tests/python/requirements.txt`, and the server built
 """
 
 import importlib
+import json
 import math
 import os
 import signal
@@ -52,11 +53,20 @@ def stubs(tmp_path_factory):
     return pb, pb_grpc
 
 
+def cargo_target_dir() -> Path:
+    """Cargo's target directory as `cargo metadata` resolves it (CARGO_TARGET_DIR, config, ./target)."""
+    metadata = subprocess.run(
+        ["cargo", "metadata", "--format-version", "1", "--no-deps"],
+        cwd=REPO, check=True, capture_output=True, text=True,
+    )
+    return Path(json.loads(metadata.stdout)["target_directory"])
+
+
 def server_binary() -> Path:
     explicit = os.environ.get("ROVLAB_SERVER_BIN")
     if explicit:
         return Path(explicit)
-    target = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
+    target = cargo_target_dir()
     for profile in ("debug", "release"):
         candidate = target / profile / "rovlab-server"
         if candidate.exists():

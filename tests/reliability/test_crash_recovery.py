@@ -1,7 +1,9 @@
 """Crash safety (issue 6, item 1): 200 runs survive three `kill -9`s of the server mid-batch.
 
 At the end every run is done exactly once (one set of metrics, one trace), and SQLite's
-integrity check passes. Runs on the debug server binary (the core is optimised in dev builds).
+integrity check passes. Runs on the debug server binary (the core is optimised in dev builds),
+found in cargo's target directory (`cargo metadata`: CARGO_TARGET_DIR, config, ./target) unless
+ROVLAB_SERVER_BIN names one.
 """
 
 import json
@@ -16,7 +18,20 @@ import urllib.request
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-SERVER = ROOT / "target" / "debug" / "rovlab-server"
+
+
+def server_binary():
+    explicit = os.environ.get("ROVLAB_SERVER_BIN")
+    if explicit:
+        return Path(explicit)
+    metadata = subprocess.run(
+        ["cargo", "metadata", "--format-version", "1", "--no-deps"],
+        cwd=ROOT, check=True, capture_output=True, text=True,
+    )
+    return Path(json.loads(metadata.stdout)["target_directory"]) / "debug" / "rovlab-server"
+
+
+SERVER = server_binary()
 RUNS = int(os.environ.get("ROVLAB_CRASH_RUNS", "200"))
 # Long enough that the batch takes several seconds on two workers, so the kills land mid-batch.
 DURATION_S = float(os.environ.get("ROVLAB_CRASH_RUN_SECONDS", "700"))

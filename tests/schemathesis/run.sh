@@ -10,7 +10,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
-SERVER=target/debug/rovlab-server
+SERVER="${ROVLAB_SERVER_BIN:-$(scripts/target-dir)/debug/rovlab-server}"
 [ -x "$SERVER" ] || { echo "build the server first: cargo build -p rovlab-server" >&2; exit 1; }
 if ! command -v schemathesis >/dev/null 2>&1; then
   python3 -m pip install --quiet --disable-pip-version-check 'schemathesis>=4.3,<5'

@@ -14,8 +14,8 @@ use rovlab_client::{
 
 use super::text::{aligned, print, print_with};
 use super::{
-    CancelArgs, CompareArgs, PaperArgs, RunsArgs, ShowArgs, SubmitArgs, TableArgs, TraceArgs,
-    progress,
+    CancelArgs, CompareArgs, ExperimentsArgs, PaperArgs, RunsArgs, ShowArgs, SubmitArgs,
+    SubmitExperimentArgs, TableArgs, TraceArgs, progress,
 };
 
 /// Reads a JSON document from `path` (`-` is standard input) and checks that it parses, so that
@@ -88,6 +88,7 @@ pub async fn submit(client: &Client, arguments: SubmitArgs) -> anyhow::Result<Ex
     };
     if let Some(path) = &arguments.scenario {
         request.scenario_json = read_json(path)?;
+        refuse_experiment_file(&request.scenario_json, path)?;
     }
     if let Some(overrides) = &arguments.overrides {
         request.overrides_json = overrides_json(overrides)?;
@@ -125,6 +126,17 @@ pub async fn paper(client: &Client, arguments: PaperArgs) -> anyhow::Result<Exit
             ..pb::SubmitExperimentRequest::default()
         })
         .await?;
+    follow_experiment(client, &response, arguments.format, arguments.units).await
+}
+
+/// Follows every run of a submitted experiment with a progress bar each, then prints its table;
+/// fails if any run did not finish.
+async fn follow_experiment(
+    client: &Client,
+    response: &pb::SubmitExperimentResponse,
+    format: rovlab_client::TableFormat,
+    units: rovlab_client::Units,
+) -> anyhow::Result<ExitCode> {
     eprintln!(
         "experiment {}: {} runs queued",
         response.id,
@@ -163,17 +175,128 @@ pub async fn paper(client: &Client, arguments: PaperArgs) -> anyhow::Result<Exit
     }
 
     let table = client
-        .comparison(
-            &Comparison::Experiment(response.id.clone()),
-            arguments.units,
-        )
+        .comparison(&Comparison::Experiment(response.id.clone()), units)
         .await?;
-    print(&format_table(&table, arguments.format))?;
+    print(&format_table(&table, format))?;
     Ok(if all_done {
         ExitCode::SUCCESS
     } else {
         ExitCode::FAILURE
     })
+}
+
+/// The keys of an experiment request (`POST /v1/experiments`).
+const EXPERIMENT_KEYS: [&str; 8] = [
+    "preset",
+    "variant",
+    "controller",
+    "base",
+    "runs",
+    "sweep",
+    "name",
+    "tags",
+];
+
+/// A scenario file given to `submit` that is an experiment request is refused with the command
+/// that takes it.
+fn refuse_experiment_file(text: &str, path: &Path) -> anyhow::Result<()> {
+    let value: serde_json::Value = serde_json::from_str(text)?;
+    if let Some(key) = ["sweep", "runs", "base"]
+        .iter()
+        .find(|key| value.get(**key).is_some())
+    {
+        bail!(
+            "{} is an experiment request (it has `{key}`): submit it with `rovlab submit-experiment {}`",
+            path.display(),
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// An experiment file as the gRPC request: each JSON member in its field, nested JSON as text.
+fn experiment_request(text: &str, source: &str) -> anyhow::Result<pb::SubmitExperimentRequest> {
+    let value: serde_json::Value = serde_json::from_str(text)?;
+    let Some(object) = value.as_object() else {
+        bail!("{source}: an experiment is a JSON object");
+    };
+    if let Some(key) = object
+        .keys()
+        .find(|key| !EXPERIMENT_KEYS.contains(&key.as_str()))
+    {
+        bail!(
+            "{source}: unknown field `{key}`, expected one of {}",
+            EXPERIMENT_KEYS.map(|key| format!("`{key}`")).join(", ")
+        );
+    }
+    let text_field = |key: &str| -> anyhow::Result<String> {
+        match object.get(key) {
+            None | Some(serde_json::Value::Null) => Ok(String::new()),
+            Some(serde_json::Value::String(text)) => Ok(text.clone()),
+            Some(_) => bail!("{source}: `{key}` must be a string"),
+        }
+    };
+    let json_field = |key: &str| match object.get(key) {
+        None | Some(serde_json::Value::Null) => String::new(),
+        Some(value) => value.to_string(),
+    };
+    let tags = match object.get("tags") {
+        None | Some(serde_json::Value::Null) => Vec::new(),
+        Some(value) => serde_json::from_value::<Vec<String>>(value.clone())
+            .with_context(|| format!("{source}: `tags` must be an array of strings"))?,
+    };
+    Ok(pb::SubmitExperimentRequest {
+        preset: text_field("preset")?,
+        variant: text_field("variant")?,
+        controller: text_field("controller")?,
+        base_scenario_json: json_field("base"),
+        runs_json: json_field("runs"),
+        sweep_json: json_field("sweep"),
+        name: text_field("name")?,
+        tags,
+    })
+}
+
+pub async fn submit_experiment(
+    client: &Client,
+    arguments: SubmitExperimentArgs,
+) -> anyhow::Result<ExitCode> {
+    let text = read_json(&arguments.file)?;
+    let mut request = experiment_request(&text, &arguments.file.display().to_string())?;
+    if let Some(name) = arguments.name {
+        request.name = name;
+    }
+    request.tags.extend(arguments.tags);
+    let response = client.submit_experiment(request).await?;
+    if !arguments.watch {
+        print(&format!("{}\n", response.id))?;
+        return Ok(ExitCode::SUCCESS);
+    }
+    follow_experiment(client, &response, arguments.format, arguments.units).await
+}
+
+pub async fn experiments(client: &Client, arguments: ExperimentsArgs) -> anyhow::Result<ExitCode> {
+    let experiments = client.list_experiments(arguments.limit).await?;
+    if experiments.is_empty() {
+        eprintln!("no experiments");
+        return Ok(ExitCode::SUCCESS);
+    }
+    let mut rows = vec![
+        ["ID", "STATUS", "RUNS", "CREATED", "NAME"]
+            .map(str::to_owned)
+            .to_vec(),
+    ];
+    for experiment in &experiments {
+        rows.push(vec![
+            experiment.id.clone(),
+            experiment.status.clone(),
+            experiment.runs.len().to_string(),
+            experiment.created_at.clone(),
+            experiment.name.clone(),
+        ]);
+    }
+    print(&aligned(&rows))?;
+    Ok(ExitCode::SUCCESS)
 }
 
 /// A run's status with its outcome: `done (unstable)`.
@@ -327,4 +450,30 @@ pub async fn cancel(client: &Client, arguments: CancelArgs) -> anyhow::Result<Ex
     let run = client.cancel_run(&arguments.run).await?;
     print(&format!("{}: {}\n", run.id, status_with_outcome(&run)))?;
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_experiment_file_maps_to_the_grpc_request() {
+        let request = experiment_request(
+            r#"{"preset": "paper", "controller": "pid", "name": "gains", "tags": ["a"],
+                "sweep": {"parameters": [{"path": "/controller/kp/2", "values": [1, 2]}]}}"#,
+            "f.json",
+        )
+        .unwrap();
+        assert_eq!(request.preset, "paper");
+        assert_eq!(request.controller, "pid");
+        assert_eq!(request.tags, ["a"]);
+        let sweep: serde_json::Value = serde_json::from_str(&request.sweep_json).unwrap();
+        assert_eq!(sweep["parameters"][0]["values"][1], 2);
+        assert!(request.runs_json.is_empty() && request.base_scenario_json.is_empty());
+        let error = experiment_request(r#"{"preset": "paper", "swep": {}}"#, "f.json").unwrap_err();
+        assert!(
+            error.to_string().contains("unknown field `swep`"),
+            "{error}"
+        );
+    }
 }

@@ -8,8 +8,9 @@ mod text;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
-use rovlab_client::{Client, DEFAULT_SERVER, TableFormat, Units};
+use rovlab_client::{Client, ConnectOptions, DEFAULT_SERVER, TableFormat, Units};
 
 /// rovlab: trajectory control of an underwater vehicle carrying an object, as an experiment
 /// service. Submit scenarios, follow them, and compare the results as in Table 1.
@@ -17,8 +18,16 @@ use rovlab_client::{Client, DEFAULT_SERVER, TableFormat, Units};
 #[command(name = "rovlab", version, propagate_version = true)]
 pub struct Cli {
     /// Address of the rovlab server (REST and gRPC on one port).
+    /// `https://` speaks TLS (WebPKI roots, plus --ca-cert); `http://` plaintext.
     #[arg(long, global = true, env = "ROVLAB_SERVER", default_value = DEFAULT_SERVER)]
     pub server: String,
+    /// API token, sent as `Authorization: Bearer` with every call (needed for writes when the
+    /// server has tokens). Prefer ROVLAB_TOKEN: a flag's value shows in the process list.
+    #[arg(long, global = true, env = "ROVLAB_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// PEM file of CA certificates to trust for an `https://` server (a private CA).
+    #[arg(long, global = true, env = "ROVLAB_CA_CERT", value_name = "FILE.pem")]
+    pub ca_cert: Option<PathBuf>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -28,6 +37,11 @@ pub enum Command {
     /// Queue one run from a scenario file (the JSON of `rovlab-sim preset`) or a preset; prints
     /// its id.
     Submit(SubmitArgs),
+    /// Queue an experiment from a file: the JSON body of `POST /v1/experiments` (a preset with
+    /// `runs` or a `sweep`, or a `base` scenario); prints its id, or follows it with --watch.
+    SubmitExperiment(SubmitExperimentArgs),
+    /// List experiments, newest first.
+    Experiments(ExperimentsArgs),
     /// Queue the Table-1 suite (PID, MF-HOSMC, MF-HOSMC-AW, MPC, AMPC), follow every run, then
     /// print the comparison table.
     Paper(PaperArgs),
@@ -76,6 +90,33 @@ pub struct SubmitArgs {
     /// Follow the run with a progress bar until it ends; exit 1 if it failed or was cancelled.
     #[arg(long)]
     pub watch: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SubmitExperimentArgs {
+    /// Experiment JSON file, or `-` for standard input.
+    #[arg(value_name = "EXPERIMENT.json")]
+    pub file: PathBuf,
+    /// A name for the experiment (replaces the file's).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// A tag; repeat for several (added to the file's).
+    #[arg(long = "tag")]
+    pub tags: Vec<String>,
+    /// Follow every run, then print the comparison table; exit 1 if any run did not finish.
+    #[arg(long)]
+    pub watch: bool,
+    #[arg(long, value_enum, default_value_t = TableFormat::Md)]
+    pub format: TableFormat,
+    #[arg(long, value_enum, default_value_t = Units::Si)]
+    pub units: Units,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ExperimentsArgs {
+    /// At most this many experiments.
+    #[arg(long, default_value_t = 50)]
+    pub limit: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -186,8 +227,23 @@ pub struct CancelArgs {
 
 /// Runs one command against the server.
 pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
-    let client = Client::connect(&cli.server).await?;
+    let ca_certificate_pem = match &cli.ca_cert {
+        Some(path) => Some(
+            std::fs::read(path)
+                .with_context(|| format!("cannot read the CA certificate {}", path.display()))?,
+        ),
+        None => None,
+    };
+    let options = ConnectOptions {
+        token: cli.token.clone(),
+        ca_certificate_pem,
+    };
+    let client = Client::connect_with(&cli.server, &options).await?;
     match cli.command {
+        Command::SubmitExperiment(arguments) => {
+            commands::submit_experiment(&client, arguments).await
+        }
+        Command::Experiments(arguments) => commands::experiments(&client, arguments).await,
         Command::Submit(arguments) => commands::submit(&client, arguments).await,
         Command::Paper(arguments) => commands::paper(&client, arguments).await,
         Command::Runs(arguments) => commands::runs(&client, arguments).await,
