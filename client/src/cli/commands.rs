@@ -254,6 +254,7 @@ fn experiment_request(text: &str, source: &str) -> anyhow::Result<pb::SubmitExpe
         sweep_json: json_field("sweep"),
         name: text_field("name")?,
         tags,
+        idempotency_key: String::new(),
     })
 }
 
