@@ -144,6 +144,9 @@ pub(crate) struct FigureQuery {
     width: Option<String>,
     /// Comma-separated run ids (the compare route only).
     runs: Option<String>,
+    /// Ignored: a version a client adds so caches fetch the figure again (the dashboard's `v`).
+    #[allow(dead_code)]
+    v: Option<String>,
 }
 
 impl FigureQuery {

@@ -308,11 +308,16 @@ async fn unknown_query_parameters_are_refused_naming_them_on_every_route() {
         let field = body["field"].as_str().unwrap();
         assert!(field == "name" || field == "channel", "{path}: {body}");
     }
-    // Documented parameters still pass.
+    // Documented parameters still pass, the dashboard's figure cache-buster `v` among them.
     assert_eq!(
         app.get("/v1/runs?status=queued&page_size=3").await.status(),
         200
     );
+    app.wait_until_ended(&id).await;
+    let figure = app
+        .get(&format!("/v1/runs/{id}/figures/error.svg?width=600&v=3"))
+        .await;
+    assert_eq!(figure.status(), 200);
     app.stop().await;
 }
 
