@@ -3,7 +3,7 @@
 //! The pure core of rovlab: the 6-DOF model of the Kaxan ROV carrying an object, its thrusters,
 //! reference trajectories, controllers (PID, MF-HOSMC, MPC, adaptive MPC), on-line identification
 //! and the metrics of Table 1 of "Control of a ROV Carrying an Object". No I/O, no async: every
-//! result is a function of its inputs (the one clock read is the controllers' compute time, which
+//! result is a function of its inputs (the one clock, [`stopwatch`], measures compute time, which
 //! is reported, never fed back), so the service (and anyone else) can embed it.
 //!
 //! Equation numbers in doc comments refer to that paper; `docs/MODEL.md` lists every equation,
@@ -21,9 +21,11 @@ pub mod control;
 pub mod error;
 pub mod estimation;
 pub mod experiment;
+pub mod linalg;
 pub mod math;
 pub mod plant;
 pub mod reference;
+pub mod stopwatch;
 
 pub use error::SpecError;
 

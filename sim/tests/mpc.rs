@@ -117,6 +117,7 @@ fn mpc(settings: &MpcSettings, duration: f64) -> MpcController {
         plant_step: PLANT_STEP,
         duration,
         thrusters: &thrusters,
+        stopwatch: rovlab_sim::stopwatch::Stopwatch::start(),
     };
     MpcController::new(settings, &context).unwrap()
 }

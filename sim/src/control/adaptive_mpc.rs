@@ -13,8 +13,6 @@
 //! A guard rejects fits that are not finite, not stable, reverse an input's direction or predict
 //! the batch worse than the current model; the current model stays and the rejection is counted.
 
-use std::time::Instant;
-
 use nalgebra::{DVector, Vector4};
 use serde::{Deserialize, Serialize};
 
@@ -254,7 +252,11 @@ impl AdaptiveMpcController {
             self.stats.skipped += 1;
             return;
         }
-        let started = self.settings.mpc.record_timing.then(Instant::now);
+        let started = self
+            .settings
+            .mpc
+            .record_timing
+            .then(|| self.core.stopwatch.seconds());
         self.stats.attempts += 1;
         let current = self.core.model.clone();
         match system_id::fit(&self.data, &current, &self.structure, &self.settings.pem) {
@@ -280,7 +282,7 @@ impl AdaptiveMpcController {
             }
         }
         if let Some(started) = started {
-            let seconds = started.elapsed().as_secs_f64();
+            let seconds = self.core.stopwatch.seconds_since(started);
             self.stats.seconds_total += seconds;
             self.stats.seconds_max = self.stats.seconds_max.max(seconds);
         }

@@ -113,6 +113,8 @@ pub struct ControllerContext<'a> {
     pub duration: f64,
     /// The thruster chain (for controllers that constrain thrust).
     pub thrusters: &'a crate::plant::thrusters::Thrusters,
+    /// The run's clock, for controllers that report their compute time.
+    pub stopwatch: crate::stopwatch::Stopwatch,
 }
 
 /// Inertial → body force map of eq. (21) (a scenario's `control.force_transform`).

@@ -6,12 +6,10 @@
 //! holds it in between; the simulator maps the held inertial force to the thrusters at the current
 //! attitude every plant step.
 //!
-//! Timing: with `record_timing` the controller measures each MPC update with `std::time::Instant`
-//! (the one use of the clock in the core; it only feeds the `mpc_solve_seconds_*` metrics and the
-//! per-update series `mpc_solve_seconds`, and never changes a result). Turn it off for
+//! Timing: with `record_timing` the controller measures each MPC update with the run's
+//! [`Stopwatch`] (given in the [`ControllerContext`]; it only feeds the `mpc_solve_seconds_*`
+//! metrics and the per-update series `mpc_solve_seconds`, and never changes a result). Turn it off for
 //! bit-identical metrics and series across runs.
-
-use std::time::Instant;
 
 use nalgebra::{DVector, Matrix4, Vector4, Vector6};
 use serde::{Deserialize, Serialize};
@@ -19,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::control::linear_model::{
     AuthorsModel, DiscreteModel, INPUTS, LinearModel, ModelMatrices, STATES, StateVector,
 };
-use crate::control::qp::{MpcQp, QpOutcome, QpSpec};
+use crate::control::qp::{MpcQp, QpFailure, QpOutcome, QpSpec};
 use crate::control::{
     ControlInput, Controller, ControllerContext, ControllerReport, PayloadChange,
 };
@@ -31,6 +29,7 @@ use crate::estimation::kalman::{
 use crate::plant::body::RigidBody;
 use crate::plant::dynamics;
 use crate::plant::thrusters::{THRUSTERS, Thrusters};
+use crate::stopwatch::Stopwatch;
 
 /// Longest prediction horizon accepted: the dense QP data grow as p².
 pub const MAX_PREDICTION_HORIZON: usize = 200;
@@ -216,6 +215,67 @@ impl Default for SolverSettings {
     }
 }
 
+impl PredictionModel {
+    /// `adaptive`: only the adaptive MPC accepts `identified`. Fields relative to the model.
+    pub fn validate(&self, adaptive: bool) -> Result<(), SpecError> {
+        match self {
+            PredictionModel::Identified if !adaptive => Err(SpecError::new(
+                "",
+                "`identified` is the adaptive controller's model: use controller type `ampc`",
+            )),
+            PredictionModel::Matrices(m) => {
+                for (r, row) in m.a.iter().enumerate() {
+                    check::all_finite(&format!("matrices.a[{r}]"), row)?;
+                }
+                for (r, row) in m.b.iter().enumerate() {
+                    check::all_finite(&format!("matrices.b[{r}]"), row)?;
+                }
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+impl MpcConstraints {
+    pub fn validate(&self) -> Result<(), SpecError> {
+        check::in_range(
+            "thrust_limit_fraction",
+            self.thrust_limit_fraction,
+            0.01,
+            1.0,
+        )?;
+        if let Some(rates) = &self.max_force_rate_per_s {
+            for (i, r) in rates.iter().enumerate() {
+                check::positive(&format!("max_force_rate_per_s[{i}]"), *r)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl OffsetFreeSettings {
+    pub fn validate(&self) -> Result<(), SpecError> {
+        for (i, v) in self.measurement_noise_std.iter().enumerate() {
+            check::in_range(&format!("measurement_noise_std[{i}]"), *v, 1e-9, 1e6)?;
+        }
+        check::in_range("state_noise_std", self.state_noise_std, 0.0, 1e6)?;
+        for (i, v) in self.disturbance_noise_std.iter().enumerate() {
+            check::in_range(&format!("disturbance_noise_std[{i}]"), *v, 1e-9, 1e6)?;
+        }
+        Ok(())
+    }
+}
+
+impl SolverSettings {
+    pub fn validate(&self) -> Result<(), SpecError> {
+        if self.max_iterations == 0 || self.max_iterations > 1000 {
+            return Err(SpecError::new("max_iterations", "must be 1 to 1000"));
+        }
+        check::in_range("tolerance", self.tolerance, 1e-12, 1e-3)
+    }
+}
+
 impl MpcSettings {
     /// The authors' weights: positions only (their MATLAB script), everything else the paper's.
     /// The authors' MPC (their `uuvSimRun_mpc_fr.m` and the MPC Toolbox's defaults): positions-only
@@ -239,6 +299,37 @@ impl MpcSettings {
     /// `adaptive`: validated as part of the adaptive MPC, which alone accepts `identified`.
     pub(crate) fn check(&self, adaptive: bool) -> Result<(), SpecError> {
         check::in_range("sample_time_s", self.sample_time_s, 1e-4, 10.0)?;
+        self.validate_horizons()?;
+        self.validate_weights()?;
+        self.prediction_model
+            .validate(adaptive)
+            .map_err(|e| e.within("prediction_model"))?;
+        self.constraints
+            .validate()
+            .map_err(|e| e.within("constraints"))?;
+        if let Some(o) = &self.offset_free {
+            o.validate().map_err(|e| e.within("offset_free"))?;
+        }
+        if let StateEstimator::MatlabDefault(e) = &self.estimator {
+            if self.offset_free.is_some() {
+                return Err(SpecError::new(
+                    "estimator",
+                    "`matlab_default` has its own disturbance model: leave `offset_free` null",
+                ));
+            }
+            e.validate().map_err(|e| e.within("estimator"))?;
+        }
+        if self.constant_input_start.len() > 1000 {
+            return Err(SpecError::new(
+                "constant_input_start",
+                "at most 1000 values",
+            ));
+        }
+        check::all_finite("constant_input_start", &self.constant_input_start)?;
+        self.solver.validate().map_err(|e| e.within("solver"))
+    }
+
+    fn validate_horizons(&self) -> Result<(), SpecError> {
         if self.prediction_horizon == 0 || self.prediction_horizon > MAX_PREDICTION_HORIZON {
             return Err(SpecError::new(
                 "prediction_horizon",
@@ -260,6 +351,10 @@ impl MpcSettings {
                 format!("must be at most {MAX_CONTROL_HORIZON}"),
             ));
         }
+        Ok(())
+    }
+
+    fn validate_weights(&self) -> Result<(), SpecError> {
         for (i, w) in self.output_weights.iter().enumerate() {
             check::in_range(&format!("output_weights[{i}]"), *w, 0.0, 1e6)?;
         }
@@ -272,90 +367,7 @@ impl MpcSettings {
         for (i, w) in self.rate_weights.iter().enumerate() {
             check::in_range(&format!("rate_weights[{i}]"), *w, 0.0, 1e6)?;
         }
-        match &self.prediction_model {
-            PredictionModel::Identified if !adaptive => {
-                return Err(SpecError::new(
-                    "prediction_model",
-                    "`identified` is the adaptive controller's model: use controller type `ampc`",
-                ));
-            }
-            PredictionModel::Matrices(m) => {
-                for (r, row) in m.a.iter().enumerate() {
-                    check::all_finite(&format!("prediction_model.matrices.a[{r}]"), row)?;
-                }
-                for (r, row) in m.b.iter().enumerate() {
-                    check::all_finite(&format!("prediction_model.matrices.b[{r}]"), row)?;
-                }
-            }
-            _ => {}
-        }
-        let c = &self.constraints;
-        check::in_range(
-            "constraints.thrust_limit_fraction",
-            c.thrust_limit_fraction,
-            0.01,
-            1.0,
-        )?;
-        if let Some(rates) = &c.max_force_rate_per_s {
-            for (i, r) in rates.iter().enumerate() {
-                check::positive(&format!("constraints.max_force_rate_per_s[{i}]"), *r)?;
-            }
-        }
-        if let Some(o) = &self.offset_free {
-            for (i, v) in o.measurement_noise_std.iter().enumerate() {
-                check::in_range(
-                    &format!("offset_free.measurement_noise_std[{i}]"),
-                    *v,
-                    1e-9,
-                    1e6,
-                )?;
-            }
-            check::in_range("offset_free.state_noise_std", o.state_noise_std, 0.0, 1e6)?;
-            for (i, v) in o.disturbance_noise_std.iter().enumerate() {
-                check::in_range(
-                    &format!("offset_free.disturbance_noise_std[{i}]"),
-                    *v,
-                    1e-9,
-                    1e6,
-                )?;
-            }
-        }
-        if let StateEstimator::MatlabDefault(e) = &self.estimator {
-            if self.offset_free.is_some() {
-                return Err(SpecError::new(
-                    "estimator",
-                    "`matlab_default` has its own disturbance model: leave `offset_free` null",
-                ));
-            }
-            for (i, v) in e.input_noise_std.iter().enumerate() {
-                check::in_range(&format!("estimator.input_noise_std[{i}]"), *v, 0.0, 1e6)?;
-            }
-            for (i, v) in e.measurement_noise_std.iter().enumerate() {
-                check::in_range(
-                    &format!("estimator.measurement_noise_std[{i}]"),
-                    *v,
-                    1e-9,
-                    1e6,
-                )?;
-            }
-            check::in_range(
-                "estimator.integrator_gain_per_sample_time",
-                e.integrator_gain_per_sample_time,
-                1e-9,
-                1e6,
-            )?;
-        }
-        if self.constant_input_start.len() > 1000 {
-            return Err(SpecError::new(
-                "constant_input_start",
-                "at most 1000 values",
-            ));
-        }
-        check::all_finite("constant_input_start", &self.constant_input_start)?;
-        if self.solver.max_iterations == 0 || self.solver.max_iterations > 1000 {
-            return Err(SpecError::new("solver.max_iterations", "must be 1 to 1000"));
-        }
-        check::in_range("solver.tolerance", self.solver.tolerance, 1e-12, 1e-3)
+        Ok(())
     }
 
     /// The model the run starts with (`identified` starts from the nominal model).
@@ -438,10 +450,63 @@ pub(crate) struct MpcStats {
     pub solver_calls: u64,
     pub solver_iterations: u64,
     pub skipped: u64,
+    /// Solves that gave no plan, for any reason; of them, `infeasible` proved infeasible and
+    /// `limited` stopped at the iteration limit.
+    pub failed: u64,
     pub infeasible: u64,
+    pub limited: u64,
     pub model_rebuilds: u64,
     pub model_rejections: u64,
     pub disturbance: Vec<(f64, Vector4<f64>)>,
+}
+
+/// Where the state the MPC predicts from comes from (the settings allow one at a time).
+enum Estimator {
+    /// The measured state, as the paper's MPC.
+    Measured,
+    /// The `offset_free` Kalman filter with its disturbance model.
+    OffsetFree(DisturbanceEstimator),
+    /// The observer MATLAB's MPC object uses by default (`estimator: matlab_default`).
+    Matlab(MatlabEstimator),
+}
+
+impl Estimator {
+    fn new(settings: &MpcSettings, discrete: &DiscreteModel) -> Self {
+        match (&settings.estimator, &settings.offset_free) {
+            (StateEstimator::MatlabDefault(e), _) => {
+                Estimator::Matlab(MatlabEstimator::new(discrete, e))
+            }
+            (StateEstimator::Measured, Some(o)) => {
+                let noise = EstimatorNoise {
+                    measurement: o.measurement_noise_std,
+                    state: o.state_noise_std,
+                    disturbance: o.disturbance_noise_std,
+                };
+                Estimator::OffsetFree(DisturbanceEstimator::new(
+                    discrete,
+                    o.disturbance_model,
+                    &noise,
+                ))
+            }
+            (StateEstimator::Measured, None) => Estimator::Measured,
+        }
+    }
+
+    fn set_model(&mut self, discrete: &DiscreteModel) {
+        match self {
+            Estimator::Measured => {}
+            Estimator::OffsetFree(estimator) => estimator.set_model(discrete),
+            Estimator::Matlab(estimator) => estimator.set_model(discrete),
+        }
+    }
+
+    fn reset(&mut self) {
+        match self {
+            Estimator::Measured => {}
+            Estimator::OffsetFree(estimator) => estimator.reset(),
+            Estimator::Matlab(estimator) => estimator.reset(),
+        }
+    }
 }
 
 /// The receding-horizon machinery shared by the MPC and the adaptive MPC.
@@ -454,8 +519,7 @@ pub(crate) struct MpcCore {
     pub model: LinearModel,
     pub discrete: DiscreteModel,
     qp: MpcQp,
-    estimator: Option<DisturbanceEstimator>,
-    matlab_estimator: Option<MatlabEstimator>,
+    estimator: Estimator,
     /// MPC samples since the last (re)start.
     samples_since_start: usize,
     next_sample_step: Option<i64>,
@@ -468,6 +532,7 @@ pub(crate) struct MpcCore {
     free: DVector<f64>,
     moves: DVector<f64>,
     pub stats: MpcStats,
+    pub stopwatch: Stopwatch,
 }
 
 impl MpcCore {
@@ -490,18 +555,7 @@ impl MpcCore {
         let discrete = model.discretise(settings.sample_time_s);
         let qp = MpcQp::new(&discrete, &settings.qp_spec(thrust_box))
             .map_err(|e| SpecError::new("prediction_model", e.to_string()))?;
-        let estimator = settings.offset_free.as_ref().map(|o| {
-            let noise = EstimatorNoise {
-                measurement: o.measurement_noise_std,
-                state: o.state_noise_std,
-                disturbance: o.disturbance_noise_std,
-            };
-            DisturbanceEstimator::new(&discrete, o.disturbance_model, &noise)
-        });
-        let matlab_estimator = match &settings.estimator {
-            StateEstimator::MatlabDefault(e) => Some(MatlabEstimator::new(&discrete, e)),
-            StateEstimator::Measured => None,
-        };
+        let estimator = Estimator::new(settings, &discrete);
         let (p, c) = (settings.prediction_horizon, settings.control_horizon);
         let samples = (context.duration / settings.sample_time_s).ceil().max(0.0) as usize + 2;
         let stats = MpcStats {
@@ -515,7 +569,7 @@ impl MpcCore {
             } else {
                 0
             }),
-            disturbance: Vec::with_capacity(if estimator.is_some() {
+            disturbance: Vec::with_capacity(if matches!(estimator, Estimator::OffsetFree(_)) {
                 samples.min(1 << 20)
             } else {
                 0
@@ -532,7 +586,6 @@ impl MpcCore {
             discrete,
             qp,
             estimator,
-            matlab_estimator,
             samples_since_start: 0,
             next_sample_step: None,
             last_input: Vector4::zeros(),
@@ -542,6 +595,7 @@ impl MpcCore {
             free: DVector::zeros(STATES * p),
             moves: DVector::zeros(INPUTS * c),
             stats,
+            stopwatch: context.stopwatch,
         })
     }
 
@@ -553,12 +607,7 @@ impl MpcCore {
         }
         let discrete = model.discretise(self.settings.sample_time_s);
         let qp = MpcQp::new(&discrete, &self.settings.qp_spec(self.thrust_box)).map_err(|e| e.0)?;
-        if let Some(estimator) = &mut self.estimator {
-            estimator.set_model(&discrete);
-        }
-        if let Some(estimator) = &mut self.matlab_estimator {
-            estimator.set_model(&discrete);
-        }
+        self.estimator.set_model(&discrete);
         self.qp = qp;
         self.model = model;
         self.discrete = discrete;
@@ -579,9 +628,12 @@ impl MpcCore {
         self.last_input
     }
 
+    /// One MPC sample: estimate the state, preview the reference, solve, follow the plan.
     fn update(&mut self, input: &ControlInput) {
-        let started = self.settings.record_timing.then(Instant::now);
-        let measured = measured_state(input);
+        let started = self
+            .settings
+            .record_timing
+            .then(|| self.stopwatch.seconds());
         let constant_input = self
             .settings
             .constant_input_start
@@ -589,26 +641,61 @@ impl MpcCore {
             .copied()
             .unwrap_or(1.0);
         self.samples_since_start = self.samples_since_start.saturating_add(1);
-        let (state, held, output_offset) = if let Some(estimator) = &mut self.matlab_estimator {
-            let (x, d) = estimator.correct(&measured);
-            (x, self.last_input, Some(d))
-        } else {
-            match &mut self.estimator {
-                Some(estimator) => {
-                    let (x, d) = estimator.update(&measured, &self.last_input);
-                    self.stats.disturbance.push((input.time, d));
-                    match estimator.kind() {
-                        DisturbanceModel::InputForce => (x, self.last_input + d, None),
-                        DisturbanceModel::OutputPosition => {
-                            let mut offset = StateVector::zeros();
-                            offset.fixed_rows_mut::<4>(0).copy_from(&d);
-                            (x, self.last_input, Some(offset))
-                        }
+        let (state, held, output_offset) = self.estimate(input.time, &measured_state(input));
+        self.preview_reference(input);
+        self.qp.free_response_with(
+            &state,
+            &held,
+            constant_input,
+            output_offset.as_ref(),
+            &self.reference,
+            &mut self.free,
+        );
+        let outcome = self.solve(input.pose);
+        self.count(outcome);
+        self.follow_plan(outcome);
+        if let Estimator::Matlab(estimator) = &mut self.estimator {
+            estimator.predict(&self.last_input, constant_input);
+        }
+        self.stats.updates += 1;
+        if let Some(started) = started {
+            self.stats
+                .solve_seconds
+                .push(self.stopwatch.seconds_since(started));
+            self.stats.solve_times.push(input.time);
+        }
+    }
+
+    /// The state to predict from, the input held over the prediction (u(k−1), plus an input
+    /// disturbance) and an output offset, from the estimator in use.
+    fn estimate(
+        &mut self,
+        time: f64,
+        measured: &StateVector,
+    ) -> (StateVector, Vector4<f64>, Option<StateVector>) {
+        match &mut self.estimator {
+            Estimator::Matlab(estimator) => {
+                let (x, d) = estimator.correct(measured);
+                (x, self.last_input, Some(d))
+            }
+            Estimator::OffsetFree(estimator) => {
+                let (x, d) = estimator.update(measured, &self.last_input);
+                self.stats.disturbance.push((time, d));
+                match estimator.kind() {
+                    DisturbanceModel::InputForce => (x, self.last_input + d, None),
+                    DisturbanceModel::OutputPosition => {
+                        let mut offset = StateVector::zeros();
+                        offset.fixed_rows_mut::<4>(0).copy_from(&d);
+                        (x, self.last_input, Some(offset))
                     }
                 }
-                None => (measured, self.last_input, None),
             }
-        };
+            Estimator::Measured => (*measured, self.last_input, None),
+        }
+    }
+
+    /// The reference over the prediction horizon, stacked as the outputs [x y z ψ ẋ ẏ ż ψ̇].
+    fn preview_reference(&mut self, input: &ControlInput) {
         let ts = self.settings.sample_time_s;
         let first = match self.settings.reference_preview {
             ReferencePreview::FromNextSample => 1.0,
@@ -624,22 +711,20 @@ impl MpcCore {
                 self.reference[row + 4 + j] = sample.velocity[j];
             }
         }
-        self.qp.free_response_with(
-            &state,
-            &held,
-            constant_input,
-            output_offset.as_ref(),
-            &self.reference,
-            &mut self.free,
-        );
+    }
+
+    /// The QP at this attitude (the thrust box turns with it).
+    fn solve(&mut self, pose: &Vector6<f64>) -> QpOutcome {
         let map = if self.qp.has_constraints() {
-            thrust_map(&self.allocation_inverse, input.pose)
+            thrust_map(&self.allocation_inverse, pose)
         } else {
             Matrix4::identity()
         };
-        let outcome = self
-            .qp
-            .solve(&self.free, &self.last_input, &map, &mut self.moves);
+        self.qp
+            .solve(&self.free, &self.last_input, &map, &mut self.moves)
+    }
+
+    fn count(&mut self, outcome: QpOutcome) {
         match outcome {
             QpOutcome::Unconstrained => {}
             QpOutcome::Skipped => self.stats.skipped += 1,
@@ -647,12 +732,21 @@ impl MpcCore {
                 self.stats.solver_calls += 1;
                 self.stats.solver_iterations += iterations as u64;
             }
-            QpOutcome::Failed { iterations } => {
+            QpOutcome::Failed { iterations, reason } => {
                 self.stats.solver_calls += 1;
                 self.stats.solver_iterations += iterations as u64;
-                self.stats.infeasible += 1;
+                self.stats.failed += 1;
+                match reason {
+                    QpFailure::Infeasible => self.stats.infeasible += 1,
+                    QpFailure::Limit => self.stats.limited += 1,
+                    QpFailure::Numerical => {}
+                }
             }
         }
+    }
+
+    /// A new plan when the solve gave finite moves; otherwise the last plan, shifted.
+    fn follow_plan(&mut self, outcome: QpOutcome) {
         let solved = !matches!(outcome, QpOutcome::Failed { .. })
             && self.moves.iter().all(|v| v.is_finite());
         if solved {
@@ -668,16 +762,6 @@ impl MpcCore {
             self.plan_age = self.plan_age.saturating_add(1);
             self.last_input = self.plan[self.plan_age.min(self.plan.len() - 1)];
         }
-        if let Some(estimator) = &mut self.matlab_estimator {
-            estimator.predict(&self.last_input, constant_input);
-        }
-        self.stats.updates += 1;
-        if let Some(started) = started {
-            self.stats
-                .solve_seconds
-                .push(started.elapsed().as_secs_f64());
-            self.stats.solve_times.push(input.time);
-        }
     }
 
     pub fn reset(&mut self) {
@@ -685,12 +769,7 @@ impl MpcCore {
         self.last_input = Vector4::zeros();
         self.plan_age = usize::MAX;
         self.samples_since_start = 0;
-        if let Some(estimator) = &mut self.estimator {
-            estimator.reset();
-        }
-        if let Some(estimator) = &mut self.matlab_estimator {
-            estimator.reset();
-        }
+        self.estimator.reset();
     }
 
     pub fn report(&self, report: &mut ControllerReport) {
@@ -715,10 +794,9 @@ impl MpcCore {
             0.0
         };
         metrics.push(("mpc_iterations_mean".into(), iterations));
-        metrics.push((
-            "mpc_qp_solved".into(),
-            (s.solver_calls - s.infeasible) as f64,
-        ));
+        metrics.push(("mpc_qp_solved".into(), (s.solver_calls - s.failed) as f64));
+        metrics.push(("mpc_qp_failed".into(), s.failed as f64));
+        metrics.push(("mpc_qp_iteration_limit".into(), s.limited as f64));
         metrics.push(("mpc_qp_skipped".into(), s.skipped as f64));
         metrics.push(("mpc_infeasible".into(), s.infeasible as f64));
         if !s.solve_seconds.is_empty() {

@@ -127,8 +127,32 @@ pub enum QpOutcome {
     Skipped,
     /// clarabel solved it in this many iterations.
     Solved { iterations: u32 },
-    /// clarabel failed (infeasible, iteration limit, numerical trouble): no new plan.
-    Failed { iterations: u32 },
+    /// clarabel gave no usable plan, for `reason`.
+    Failed { iterations: u32, reason: QpFailure },
+}
+
+/// Why a constrained solve gave no plan: clarabel's status, in the terms the MPC counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QpFailure {
+    /// The constraints admit no plan (clarabel's primal or dual infeasibility certificate).
+    Infeasible,
+    /// Stopped at its iteration or time limit before converging: the QP may well be feasible.
+    Limit,
+    /// Numerical trouble: insufficient progress, a non-finite solution, refused data updates.
+    Numerical,
+}
+
+impl QpFailure {
+    fn of(status: SolverStatus) -> Self {
+        match status {
+            SolverStatus::PrimalInfeasible
+            | SolverStatus::DualInfeasible
+            | SolverStatus::AlmostPrimalInfeasible
+            | SolverStatus::AlmostDualInfeasible => QpFailure::Infeasible,
+            SolverStatus::MaxIterations | SolverStatus::MaxTime => QpFailure::Limit,
+            _ => QpFailure::Numerical,
+        }
+    }
 }
 
 /// The QP data of one prediction model.
@@ -483,7 +507,10 @@ impl ConstrainedSolver {
             self.map = *map;
         }
         if !ok {
-            return QpOutcome::Failed { iterations: 0 };
+            return QpOutcome::Failed {
+                iterations: 0,
+                reason: QpFailure::Numerical,
+            };
         }
         self.solver.solve();
         let solution = &self.solver.solution;
@@ -503,7 +530,13 @@ impl ConstrainedSolver {
                 }
                 QpOutcome::Solved { iterations }
             }
-            _ => QpOutcome::Failed { iterations },
+            status => QpOutcome::Failed {
+                iterations,
+                reason: match status {
+                    SolverStatus::Solved | SolverStatus::AlmostSolved => QpFailure::Numerical,
+                    status => QpFailure::of(status),
+                },
+            },
         }
     }
 }
@@ -799,6 +832,55 @@ mod tests {
         let mut moves = DVector::zeros(40);
         let outcome = qp.solve(&free, &last, &Matrix4::identity(), &mut moves);
         assert!(matches!(outcome, QpOutcome::Failed { .. }), "{outcome:?}");
+    }
+
+    #[test]
+    fn an_iteration_limit_is_a_limit_not_infeasibility() {
+        let mut s = spec();
+        s.thrust_box = Some((Vector4::repeat(-60.0), Vector4::repeat(60.0)));
+        s.max_iterations = 1;
+        let mut qp = MpcQp::new(&model(), &s).unwrap();
+        let last = Vector4::new(20.0, 0.0, 0.0, 0.0);
+        let mut free = DVector::zeros(200);
+        qp.free_response(
+            &StateVector::zeros(),
+            &last,
+            None,
+            &ramp(25, 1.0),
+            &mut free,
+        );
+        let mut moves = DVector::zeros(40);
+        let outcome = qp.solve(&free, &last, &Matrix4::identity(), &mut moves);
+        assert_eq!(
+            outcome,
+            QpOutcome::Failed {
+                iterations: 1,
+                reason: QpFailure::Limit
+            }
+        );
+        // The same QP with room to converge is solved: it was never infeasible.
+        s.max_iterations = 100;
+        let mut qp = MpcQp::new(&model(), &s).unwrap();
+        let outcome = qp.solve(&free, &last, &Matrix4::identity(), &mut moves);
+        assert!(matches!(outcome, QpOutcome::Solved { .. }), "{outcome:?}");
+    }
+
+    #[test]
+    fn clarabels_statuses_map_to_what_the_mpc_counts() {
+        assert_eq!(
+            QpFailure::of(SolverStatus::PrimalInfeasible),
+            QpFailure::Infeasible
+        );
+        assert_eq!(
+            QpFailure::of(SolverStatus::AlmostDualInfeasible),
+            QpFailure::Infeasible
+        );
+        assert_eq!(QpFailure::of(SolverStatus::MaxIterations), QpFailure::Limit);
+        assert_eq!(QpFailure::of(SolverStatus::MaxTime), QpFailure::Limit);
+        assert_eq!(
+            QpFailure::of(SolverStatus::InsufficientProgress),
+            QpFailure::Numerical
+        );
     }
 
     #[test]

@@ -34,9 +34,10 @@ use nalgebra::{DMatrix, DVector, SMatrix, SVector, Vector3, Vector4};
 use serde::{Deserialize, Serialize};
 
 use crate::control::linear_model::{
-    AUGMENTED, INPUT_NAMES, INPUTS, LinearModel, STATE_NAMES, STATES, StateVector, one_norm,
+    AUGMENTED, INPUT_NAMES, INPUTS, LinearModel, STATE_NAMES, STATES, StateVector,
 };
 use crate::error::{SpecError, check};
+use crate::linalg::one_norm;
 
 /// Regressor z = [x; u; 1].
 pub const REGRESSORS: usize = AUGMENTED;
@@ -241,7 +242,7 @@ fn regressor(state: &StateVector, input: &Vector4<f64>) -> Regressor {
 
 /// Φ = [A_d − I, B_d, E_d] of the model discretised with step h.
 pub fn increment_map(model: &LinearModel, h: f64) -> IncrementMap {
-    let phi = crate::control::linear_model::expm(&(model.augmented() * h));
+    let phi = crate::linalg::expm(&(model.augmented() * h));
     let mut map: IncrementMap = phi.fixed_view::<STATES, REGRESSORS>(0, 0).into_owned();
     for i in 0..STATES {
         map[(i, i)] -= 1.0;
@@ -395,77 +396,29 @@ pub fn fit(
     if data.is_empty() || structure.is_empty() {
         return None;
     }
-    let h = data.sample_time;
     let (l, c, floor) = data.square_root();
     if l.ncols() == 0 {
         return None;
     }
-    let residual_of = |map: &IncrementMap| -> DMatrix<f64> {
-        let m = DMatrix::from_column_slice(STATES, REGRESSORS, map.as_slice());
-        &m * &l - &c
-    };
-    let cost_of = |theta: &DVector<f64>| -> f64 {
-        let model = structure.with_parameters(initial, theta);
-        if !model.is_finite() {
-            return f64::INFINITY;
-        }
-        residual_of(&increment_map(&model, h)).norm_squared()
+    let problem = PemProblem {
+        sample_time: data.sample_time,
+        l,
+        c,
+        initial,
+        structure,
     };
     let initial_theta = structure.parameters(initial);
-    let initial_cost = cost_of(&initial_theta);
-    let mut theta = initial_theta.clone();
-    let mut cost = initial_cost;
-    let mut started_from_finite_differences = false;
-    let candidate = settings
-        .finite_difference_start
-        .then(|| finite_difference_estimate(data, initial, structure));
-    if let Some(candidate) = candidate.flatten() {
-        let candidate_cost = cost_of(&candidate);
-        if candidate_cost < cost {
-            theta = candidate;
-            cost = candidate_cost;
-            started_from_finite_differences = true;
-        }
-    }
-    let n = structure.len();
-    let mut derivatives = Vec::with_capacity(n);
+    let initial_cost = problem.cost(&initial_theta);
+    let (mut theta, mut cost, started_from_finite_differences) =
+        problem.starting_point(data, settings, initial_theta, initial_cost);
+    let mut derivatives = Vec::with_capacity(structure.len());
     let mut lambda = 1e-3;
     let mut iterations = 0;
     for _ in 0..settings.max_iterations {
-        let model = structure.with_parameters(initial, &theta);
-        let map = increment_map_with_derivatives(&model, h, structure, &mut derivatives);
-        let r = residual_of(&map);
-        let rows = r.len();
-        let mut jacobian = DMatrix::zeros(rows, n);
-        for (i, d) in derivatives.iter().enumerate() {
-            let column = DMatrix::from_column_slice(STATES, REGRESSORS, d.as_slice()) * &l;
-            jacobian.column_mut(i).copy_from_slice(column.as_slice());
-        }
-        let r = DVector::from_column_slice(r.as_slice());
-        let normal = jacobian.transpose() * &jacobian;
-        let gradient = jacobian.transpose() * &r;
-        let diagonal_max = normal.diagonal().max().max(f64::MIN_POSITIVE);
-        let mut improved = None;
-        while lambda < 1e12 {
-            let mut damped = normal.clone();
-            for i in 0..n {
-                damped[(i, i)] += lambda * (normal[(i, i)] + 1e-12 * diagonal_max);
-            }
-            let Some(cholesky) = damped.cholesky() else {
-                lambda *= 4.0;
-                continue;
-            };
-            let step = -cholesky.solve(&gradient);
-            let candidate = &theta + &step;
-            let candidate_cost = cost_of(&candidate);
-            if candidate_cost < cost {
-                improved = Some((candidate, candidate_cost));
-                lambda = (lambda / 3.0).max(1e-12);
-                break;
-            }
-            lambda *= 4.0;
-        }
-        let Some((candidate, candidate_cost)) = improved else {
+        let (jacobian, r) = problem.linearise(&theta, &mut derivatives);
+        let Some((candidate, candidate_cost)) =
+            problem.damped_step(&jacobian, &r, &theta, cost, &mut lambda)
+        else {
             break;
         };
         let decrease = cost - candidate_cost;
@@ -483,6 +436,105 @@ pub fn fit(
         iterations,
         started_from_finite_differences,
     })
+}
+
+/// Criterion (37) of a batch in its square-root form: the residual of a model is `Φ·L − C`.
+struct PemProblem<'a> {
+    sample_time: f64,
+    l: DMatrix<f64>,
+    c: DMatrix<f64>,
+    initial: &'a LinearModel,
+    structure: &'a ParameterStructure,
+}
+
+impl PemProblem<'_> {
+    fn residual(&self, map: &IncrementMap) -> DMatrix<f64> {
+        let m = DMatrix::from_column_slice(STATES, REGRESSORS, map.as_slice());
+        &m * &self.l - &self.c
+    }
+
+    fn cost(&self, theta: &DVector<f64>) -> f64 {
+        let model = self.structure.with_parameters(self.initial, theta);
+        if !model.is_finite() {
+            return f64::INFINITY;
+        }
+        self.residual(&increment_map(&model, self.sample_time))
+            .norm_squared()
+    }
+
+    /// The given model's parameters, or the finite-difference estimate when asked for and better.
+    fn starting_point(
+        &self,
+        data: &IdentificationData,
+        settings: &PemSettings,
+        theta: DVector<f64>,
+        cost: f64,
+    ) -> (DVector<f64>, f64, bool) {
+        let candidate = settings
+            .finite_difference_start
+            .then(|| finite_difference_estimate(data, self.initial, self.structure));
+        if let Some(candidate) = candidate.flatten() {
+            let candidate_cost = self.cost(&candidate);
+            if candidate_cost < cost {
+                return (candidate, candidate_cost, true);
+            }
+        }
+        (theta, cost, false)
+    }
+
+    /// The residual at `theta` and its Jacobian in the parameters (from the analytic derivatives
+    /// of the exponential).
+    fn linearise(
+        &self,
+        theta: &DVector<f64>,
+        derivatives: &mut Vec<IncrementMap>,
+    ) -> (DMatrix<f64>, DVector<f64>) {
+        let model = self.structure.with_parameters(self.initial, theta);
+        let map =
+            increment_map_with_derivatives(&model, self.sample_time, self.structure, derivatives);
+        let r = self.residual(&map);
+        let mut jacobian = DMatrix::zeros(r.len(), self.structure.len());
+        for (i, d) in derivatives.iter().enumerate() {
+            let column = DMatrix::from_column_slice(STATES, REGRESSORS, d.as_slice()) * &self.l;
+            jacobian.column_mut(i).copy_from_slice(column.as_slice());
+        }
+        (jacobian, DVector::from_column_slice(r.as_slice()))
+    }
+
+    /// One Levenberg-Marquardt step: raise the damping `lambda` until a step lowers the cost (then
+    /// relax it), or give up at 1e12.
+    fn damped_step(
+        &self,
+        jacobian: &DMatrix<f64>,
+        r: &DVector<f64>,
+        theta: &DVector<f64>,
+        cost: f64,
+        lambda: &mut f64,
+    ) -> Option<(DVector<f64>, f64)> {
+        let n = self.structure.len();
+        let normal = jacobian.transpose() * jacobian;
+        let gradient = jacobian.transpose() * r;
+        let diagonal_max = normal.diagonal().max().max(f64::MIN_POSITIVE);
+        while *lambda < 1e12 {
+            let mut damped = normal.clone();
+            for i in 0..n {
+                damped[(i, i)] += *lambda * (normal[(i, i)] + 1e-12 * diagonal_max);
+            }
+            let Some(cholesky) = damped.cholesky() else {
+                *lambda *= 4.0;
+                continue;
+            };
+            let step = -cholesky.solve(&gradient);
+            let candidate = theta + &step;
+            let candidate_cost = self.cost(&candidate);
+            if candidate_cost < cost {
+                *lambda = (*lambda / 3.0).max(1e-12);
+                return Some((candidate, candidate_cost));
+            }
+            *lambda *= 4.0;
+        }
+        None
+    }
 }
 
 /// Equation-error fit of the accelerations: each acceleration row ∆v/h ≈ [A B E]_row·z by linear

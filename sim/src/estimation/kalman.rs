@@ -17,6 +17,7 @@ use nalgebra::{DMatrix, DVector, SMatrix, SVector, Vector4};
 use serde::{Deserialize, Serialize};
 
 use crate::control::linear_model::{DiscreteModel, INPUTS, STATES, StateVector};
+use crate::error::{SpecError, check};
 
 const AUGMENTED_STATES: usize = STATES + INPUTS;
 type AugmentedVector = SVector<f64, AUGMENTED_STATES>;
@@ -228,6 +229,23 @@ pub enum InitialEstimate {
     Nominal,
     /// x̂ = the first measurement, d̂ = 0.
     FirstMeasurement,
+}
+
+impl MatlabEstimatorSettings {
+    pub fn validate(&self) -> Result<(), SpecError> {
+        for (i, v) in self.input_noise_std.iter().enumerate() {
+            check::in_range(&format!("input_noise_std[{i}]"), *v, 0.0, 1e6)?;
+        }
+        for (i, v) in self.measurement_noise_std.iter().enumerate() {
+            check::in_range(&format!("measurement_noise_std[{i}]"), *v, 1e-9, 1e6)?;
+        }
+        check::in_range(
+            "integrator_gain_per_sample_time",
+            self.integrator_gain_per_sample_time,
+            1e-9,
+            1e6,
+        )
+    }
 }
 
 impl Default for MatlabEstimatorSettings {

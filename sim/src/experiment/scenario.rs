@@ -14,6 +14,7 @@ use crate::plant::vehicle::{Environment, VehicleParams};
 use crate::reference::TrajectorySpec;
 
 pub use crate::control::ForceTransform;
+pub use crate::control::open_loop::OpenLoopSettings;
 
 /// Longest simulated duration accepted (s): an hour at 100 Hz is 360 000 steps.
 pub const MAX_DURATION_S: f64 = 3600.0;
@@ -70,13 +71,6 @@ pub enum ControllerSpec {
     Ampc(AdaptiveMpcSettings),
     /// Fixed thruster voltages, no feedback (physics checks, identification experiments).
     OpenLoop(OpenLoopSettings),
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct OpenLoopSettings {
-    /// Voltage of each thruster (V), before saturation and dead-band.
-    pub voltages: [f64; 4],
 }
 
 /// The control framework of Figure 3 around the controller.
@@ -221,7 +215,7 @@ impl ControllerSpec {
             ControllerSpec::MfHosmc(s) => s.validate(),
             ControllerSpec::Mpc(s) => s.validate(),
             ControllerSpec::Ampc(s) => s.validate(),
-            ControllerSpec::OpenLoop(s) => check::all_finite("voltages", &s.voltages),
+            ControllerSpec::OpenLoop(s) => s.validate(),
         }
     }
 }

@@ -1,12 +1,11 @@
 //! The closed loop of Figure 3, integrated with RK4 (Section 4.3): reference → controller →
 //! force transform (21) → allocation (22) → inverse fit, saturation → thrusters (18)-(19) → plant (5).
 
-use std::time::Instant;
-
 use nalgebra::{SVector, Vector3, Vector4, Vector6};
 
 use crate::control::adaptive_mpc::AdaptiveMpcController;
 use crate::control::mpc::MpcController;
+use crate::control::open_loop::OpenLoop;
 use crate::control::pid::Pid;
 use crate::control::sliding_mode::SlidingMode;
 use crate::control::{
@@ -24,6 +23,7 @@ use crate::plant::body::RigidBody;
 use crate::plant::dynamics::{self, Attitude, State};
 use crate::plant::thrusters::{ThrustCommand, Thrusters};
 use crate::reference::{Reference, ReferenceSample};
+use crate::stopwatch::Stopwatch;
 
 /// Most continuous controller states the integrator carries.
 pub const MAX_CONTROLLER_STATES: usize = 8;
@@ -93,7 +93,7 @@ pub fn run_with(
 
 enum Actuation {
     Feedback(Box<dyn Controller>),
-    Voltages(Vector4<f64>),
+    Voltages(OpenLoop),
 }
 
 /// What one evaluation of the loop produced: logged at major steps, applied at every stage.
@@ -130,6 +130,7 @@ struct Simulation<'a> {
     /// The last reference sample: RK4's second and third stages share their time.
     last_reference: std::cell::Cell<(f64, ReferenceSample)>,
     metrics: MetricsAccumulator,
+    stopwatch: Stopwatch,
     /// The trace's columns, and the row buffer they are written into at each logged sample.
     channels: ChannelSet,
     row: Vec<f64>,
@@ -141,6 +142,7 @@ impl<'a> Simulation<'a> {
         let environment = &scenario.environment;
         let nominal_body = RigidBody::vehicle(&scenario.vehicle, environment);
         let thrusters = Thrusters::new(&scenario.vehicle.thrusters);
+        let stopwatch = Stopwatch::start();
         let reference = scenario
             .trajectory
             .build()
@@ -150,6 +152,7 @@ impl<'a> Simulation<'a> {
             plant_step: scenario.simulation.step_s,
             duration: scenario.simulation.duration_s,
             thrusters: &thrusters,
+            stopwatch,
         };
         let actuation =
             build_actuation(&scenario.controller, &context).map_err(|e| e.within("controller"))?;
@@ -185,6 +188,7 @@ impl<'a> Simulation<'a> {
             major_calls: 0,
             last_reference: std::cell::Cell::new((f64::NAN, ReferenceSample::default())),
             metrics: MetricsAccumulator::new(scenario.simulation.step_s),
+            stopwatch,
             row: Vec::with_capacity(channels.len()),
             trace: Trace::new(
                 channels.names(),
@@ -195,7 +199,7 @@ impl<'a> Simulation<'a> {
     }
 
     fn run(&mut self, should_stop: &mut dyn FnMut(Progress) -> bool) -> RunResult {
-        let started = Instant::now();
+        let started = self.stopwatch.seconds();
         let sim = &self.scenario.simulation;
         let (dt, steps) = (sim.step_s, self.scenario.steps());
         let mut state = Augmented::zeros();
@@ -251,7 +255,7 @@ impl<'a> Simulation<'a> {
         }
         let mut metrics = self
             .metrics
-            .finish(unstable_onset, started.elapsed().as_secs_f64());
+            .finish(unstable_onset, self.stopwatch.seconds_since(started));
         let mut series = Vec::new();
         if let Actuation::Feedback(controller) = &self.actuation {
             let report = controller.report();
@@ -366,11 +370,11 @@ impl<'a> Simulation<'a> {
                 if stage == 0 {
                     self.major_calls += 1;
                 }
-                let started = timed.then(Instant::now);
+                let started = timed.then(|| self.stopwatch.seconds());
                 let force = controller.evaluate(&input, &continuous[..n]);
                 if let Some(started) = started {
                     self.metrics
-                        .record_controller_call(started.elapsed().as_secs_f64());
+                        .record_controller_call(self.stopwatch.seconds_since(started));
                 }
                 self.held_force = force;
                 force
@@ -378,7 +382,7 @@ impl<'a> Simulation<'a> {
             Actuation::Feedback(_) => self.held_force,
         };
         let command = match &self.actuation {
-            Actuation::Voltages(v) => self.voltage_command(v),
+            Actuation::Voltages(open_loop) => open_loop.command(&self.thrusters),
             Actuation::Feedback(_) => self.thrusters.command(&body_force_4dof(
                 self.scenario.control.force_transform,
                 &attitude,
@@ -405,18 +409,6 @@ impl<'a> Simulation<'a> {
         let sample = self.reference.sample(time);
         self.last_reference.set((time, sample));
         sample
-    }
-
-    fn voltage_command(&self, voltages: &Vector4<f64>) -> ThrustCommand {
-        let limit = self.thrusters.params.voltage_limit_v;
-        let voltage = voltages.map(|v| v.clamp(-limit, limit));
-        let thrust = Vector4::from_fn(|i, _| self.thrusters.thrust_at(i, voltage[i]));
-        ThrustCommand {
-            desired_thrust: thrust,
-            voltage,
-            thrust,
-            saturated: std::array::from_fn(|i| voltage[i].abs() >= limit),
-        }
     }
 
     /// One RK4 step of plant and controller states. With zero-order hold the thrust of the major
@@ -571,6 +563,6 @@ fn build_actuation(
         ControllerSpec::Ampc(s) => {
             Actuation::Feedback(Box::new(AdaptiveMpcController::new(s, context)?))
         }
-        ControllerSpec::OpenLoop(s) => Actuation::Voltages(Vector4::from(s.voltages)),
+        ControllerSpec::OpenLoop(s) => Actuation::Voltages(OpenLoop::new(s)),
     })
 }
