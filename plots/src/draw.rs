@@ -43,8 +43,38 @@ pub(crate) fn draw(
         _ => 3,
     };
     let rows = panels.len().div_ceil(columns).max(1);
+    let legend = legend_entries(panels, colours, options);
+    let width = options.width_px;
+    let legend_layout = layout_legend(&legend, width);
+    let legend_rows = legend_layout.last().map_or(1, |(_, row, _)| row + 1);
+    let header = TITLE_HEIGHT_PX + legend_rows as u32 * LEGEND_ROW_HEIGHT_PX + 6;
+    let height = options
+        .height_px
+        .unwrap_or(header + rows as u32 * ROW_HEIGHT_PX);
+    let time_range = shared_time_range(panels);
 
-    // Only the runs drawn in some panel: an experiment's PID run has no identified parameters.
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(drawing_error)?;
+        let (top, body) = root.split_vertically(header.min(height / 2));
+        draw_header(&top, title, &legend, &legend_layout)?;
+        let areas = body.split_evenly((rows, columns));
+        for (area, panel) in areas.iter().zip(panels) {
+            draw_panel(area, panel, time_range, colours, options)?;
+        }
+        root.present().map_err(drawing_error)?;
+    }
+    Ok(svg)
+}
+
+/// The runs drawn in some panel (an experiment's PID run has no identified parameters), then the
+/// reference, the saturation limits and the pickup when the figure shows them.
+fn legend_entries(
+    panels: &[Panel<'_>],
+    colours: &[(String, RGBColor)],
+    options: &FigureOptions,
+) -> Vec<LegendEntry> {
     let drawn = |index: usize| {
         panels.iter().any(|panel| {
             panel
@@ -90,16 +120,11 @@ pub(crate) fn draw(
             dashed: true,
         });
     }
+    legend
+}
 
-    let width = options.width_px;
-    let legend_layout = layout_legend(&legend, width);
-    let legend_rows = legend_layout.last().map_or(1, |(_, row, _)| row + 1);
-    let header = TITLE_HEIGHT_PX + legend_rows as u32 * LEGEND_ROW_HEIGHT_PX + 6;
-    let height = options
-        .height_px
-        .unwrap_or(header + rows as u32 * ROW_HEIGHT_PX);
-
-    // One time axis for every panel, so that the panels line up.
+/// One time axis for every panel, so that the panels line up.
+fn shared_time_range(panels: &[Panel<'_>]) -> (f64, f64) {
     let time_range = extent(panels.iter().flat_map(|panel| {
         panel
             .lines
@@ -107,25 +132,11 @@ pub(crate) fn draw(
             .flat_map(|line| line.time.iter().copied())
     }))
     .unwrap_or((0.0, 1.0));
-    let time_range = if time_range.1 > time_range.0 {
+    if time_range.1 > time_range.0 {
         time_range
     } else {
         padded(time_range)
-    };
-
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (width, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(drawing_error)?;
-        let (top, body) = root.split_vertically(header.min(height / 2));
-        draw_header(&top, title, &legend, &legend_layout)?;
-        let areas = body.split_evenly((rows, columns));
-        for (area, panel) in areas.iter().zip(panels) {
-            draw_panel(area, panel, time_range, colours, options)?;
-        }
-        root.present().map_err(drawing_error)?;
     }
-    Ok(svg)
 }
 
 /// Where each legend entry goes: (x offset, row, text width), wrapping at the figure's width.
