@@ -464,17 +464,18 @@ pub(crate) struct MpcStats {
 enum Estimator {
     /// The measured state, as the paper's MPC.
     Measured,
-    /// The `offset_free` Kalman filter with its disturbance model.
-    OffsetFree(DisturbanceEstimator),
+    /// The `offset_free` Kalman filter with its disturbance model. (Both filters are boxed: they
+    /// hold fixed-size covariances of several hundred bytes.)
+    OffsetFree(Box<DisturbanceEstimator>),
     /// The observer MATLAB's MPC object uses by default (`estimator: matlab_default`).
-    Matlab(MatlabEstimator),
+    Matlab(Box<MatlabEstimator>),
 }
 
 impl Estimator {
     fn new(settings: &MpcSettings, discrete: &DiscreteModel) -> Self {
         match (&settings.estimator, &settings.offset_free) {
             (StateEstimator::MatlabDefault(e), _) => {
-                Estimator::Matlab(MatlabEstimator::new(discrete, e))
+                Estimator::Matlab(Box::new(MatlabEstimator::new(discrete, e)))
             }
             (StateEstimator::Measured, Some(o)) => {
                 let noise = EstimatorNoise {
@@ -482,11 +483,11 @@ impl Estimator {
                     state: o.state_noise_std,
                     disturbance: o.disturbance_noise_std,
                 };
-                Estimator::OffsetFree(DisturbanceEstimator::new(
+                Estimator::OffsetFree(Box::new(DisturbanceEstimator::new(
                     discrete,
                     o.disturbance_model,
                     &noise,
-                ))
+                )))
             }
             (StateEstimator::Measured, None) => Estimator::Measured,
         }
