@@ -10,8 +10,9 @@ use nalgebra::SMatrix;
 /// Why not nalgebra's `exp()`: it implements the newer Al-Mohy-Higham variant well (the tests below
 /// compare the two to 1e-13), but it works on heap-allocated copies and is generic over complex
 /// fields; this one stays on the stack for the fixed 13×13 ZOH generator. Measured with
-/// `cargo bench -p rovlab-sim --bench linalg` on the Kaxan's generator: 10.9 µs against nalgebra's
-/// 26.6 µs (median of 100 samples), and identification evaluates it at every Gauss-Newton step.
+/// `cargo bench --profile dev -p rovlab-sim --bench linalg` (the dev profile builds the core and
+/// nalgebra at opt-level 3) on the Kaxan's generator: 10.9 µs against nalgebra's 26.6 µs (median
+/// of 100 samples); identification evaluates it at every Gauss-Newton step.
 pub fn expm<const N: usize>(a: &SMatrix<f64, N, N>) -> SMatrix<f64, N, N> {
     // θ_m of Higham (2005), Table 2.3, for m = 3, 5, 7, 9, 13.
     const THETA: [(usize, f64); 4] = [
