@@ -105,7 +105,7 @@ pub struct Config {
     #[arg(long, env = "ROVLAB_RATE_LIMIT_PER_SECOND", default_value_t = 0.0)]
     pub rate_limit_per_second: f64,
 
-    /// Requests a client may make in a burst above its rate (the token bucket's size).
+    /// Requests a client may make at once above its rate (the burst of its allowance).
     #[arg(long, env = "ROVLAB_RATE_LIMIT_BURST", default_value_t = 100)]
     pub rate_limit_burst: u32,
 
