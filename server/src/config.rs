@@ -127,7 +127,8 @@ pub struct Config {
     )]
     pub header_read_timeout_seconds: f64,
 
-    /// A connection on which no byte moves either way for this long is closed (s).
+    /// A connection that carries no request for this long is closed (s); a request lasts until
+    /// its response body ends.
     #[arg(long, env = "ROVLAB_IDLE_TIMEOUT_SECONDS", default_value_t = 90.0)]
     pub idle_timeout_seconds: f64,
 

@@ -7,26 +7,28 @@
 //!   new connections wait in the kernel's backlog until a slot frees (probes queue, nothing
 //!   starves for file descriptors);
 //! - an HTTP/1 request's headers must arrive within `header_read_timeout`;
-//! - a connection on which no byte moves either way for `idle_timeout` is closed (an idle TCP
-//!   connection, an idle keep-alive connection);
+//! - a connection that carries no request for `idle_timeout` is closed (an idle TCP connection,
+//!   an idle keep-alive connection, an idle HTTP/2 connection however it answers pings); a
+//!   request is carried until its response body ends, so long streams stay;
 //! - HTTP/2 connections are pinged every `http2_keepalive_interval` and closed when a ping is not
 //!   answered within `http2_keepalive_timeout`;
 //! - accept errors (`EMFILE` and the like) are retried with a backoff instead of a busy loop.
 
-use std::io;
+use std::convert::Infallible;
 use std::pin::Pin;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::task::{Context, Poll};
 use std::time::Duration;
 
 use axum::Router;
+use axum::body::{Body, Bytes};
 use axum::extract::ConnectInfo;
+use hyper::body::{Body as HttpBody, Frame, SizeHint};
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
 use hyper_util::server::graceful::GracefulShutdown;
-use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
-use tokio::net::{TcpListener, TcpStream};
+use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, watch};
 use tokio::time::Instant;
 use tower::ServiceExt;
@@ -95,16 +97,27 @@ pub async fn serve(
         };
         backoff = ACCEPT_BACKOFF.0;
         let _ = stream.set_nodelay(true);
-        let (io, activity) = Watched::new(stream);
+        let activity = Activity::new();
         let service = hyper::service::service_fn({
             let router = router.clone();
+            let activity = activity.clone();
             move |mut request: hyper::Request<hyper::body::Incoming>| {
+                let in_flight = activity.begin();
                 request.extensions_mut().insert(ConnectInfo(peer));
-                router.clone().oneshot(request.map(axum::body::Body::new))
+                let response = router.clone().oneshot(request.map(Body::new));
+                async move {
+                    let response = response.await?;
+                    Ok::<_, Infallible>(response.map(|body| {
+                        Body::new(Tracked {
+                            body,
+                            _in_flight: in_flight,
+                        })
+                    }))
+                }
             }
         });
         let connection = builder
-            .serve_connection_with_upgrades(TokioIo::new(io), service)
+            .serve_connection_with_upgrades(TokioIo::new(stream), service)
             .into_owned();
         let connection = graceful.watch(connection);
         let idle_timeout = limits.idle_timeout;
@@ -136,13 +149,23 @@ fn builder(limits: &ConnectionLimits) -> auto::Builder<TokioExecutor> {
     builder
 }
 
-/// When a byte last moved on a connection, as ms since `start`.
+/// A connection's requests: how many are in flight (until their response bodies end) and when
+/// the last one began or ended, as ms since `start`.
 struct Activity {
     start: Instant,
     last_ms: AtomicU64,
+    in_flight: AtomicUsize,
 }
 
 impl Activity {
+    fn new() -> Arc<Self> {
+        Arc::new(Activity {
+            start: Instant::now(),
+            last_ms: AtomicU64::new(0),
+            in_flight: AtomicUsize::new(0),
+        })
+    }
+
     fn touch(&self) {
         let elapsed = self.start.elapsed().as_millis() as u64;
         self.last_ms.store(elapsed, Ordering::Relaxed);
@@ -152,89 +175,62 @@ impl Activity {
         self.start + Duration::from_millis(self.last_ms.load(Ordering::Relaxed))
     }
 
-    /// Completes once no byte has moved for `timeout`.
+    fn begin(self: &Arc<Self>) -> InFlight {
+        self.in_flight.fetch_add(1, Ordering::Relaxed);
+        self.touch();
+        InFlight(self.clone())
+    }
+
+    /// Completes once no request has been in flight for `timeout`. HTTP/2 pings and TCP
+    /// keep-alives do not count: a connection is idle when it carries no request.
     async fn idle_for(self: Arc<Self>, timeout: Duration) {
         loop {
             let deadline = self.last() + timeout;
-            if Instant::now() >= deadline {
+            let now = Instant::now();
+            if self.in_flight.load(Ordering::Relaxed) > 0 {
+                tokio::time::sleep(timeout).await;
+            } else if now >= deadline {
                 return;
+            } else {
+                tokio::time::sleep_until(deadline).await;
             }
-            tokio::time::sleep_until(deadline).await;
         }
     }
 }
 
-/// A TCP stream that records when bytes move, for the idle timeout.
-struct Watched {
-    stream: TcpStream,
-    activity: Arc<Activity>,
-}
+/// One request in flight, from its start to the end (or drop) of its response body.
+struct InFlight(Arc<Activity>);
 
-impl Watched {
-    fn new(stream: TcpStream) -> (Self, Arc<Activity>) {
-        let activity = Arc::new(Activity {
-            start: Instant::now(),
-            last_ms: AtomicU64::new(0),
-        });
-        (
-            Watched {
-                stream,
-                activity: activity.clone(),
-            },
-            activity,
-        )
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        self.0.touch();
+        self.0.in_flight.fetch_sub(1, Ordering::Relaxed);
     }
 }
 
-impl AsyncRead for Watched {
-    fn poll_read(
+/// A response body that holds its request's [`InFlight`] until it ends, so a long stream (server-
+/// sent events, a gRPC stream) keeps its connection from being idle.
+struct Tracked {
+    body: Body,
+    _in_flight: InFlight,
+}
+
+impl HttpBody for Tracked {
+    type Data = Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
         mut self: Pin<&mut Self>,
         cx: &mut Context<'_>,
-        buf: &mut ReadBuf<'_>,
-    ) -> Poll<io::Result<()>> {
-        let before = buf.filled().len();
-        let polled = Pin::new(&mut self.stream).poll_read(cx, buf);
-        if buf.filled().len() > before {
-            self.activity.touch();
-        }
-        polled
-    }
-}
-
-impl AsyncWrite for Watched {
-    fn poll_write(
-        mut self: Pin<&mut Self>,
-        cx: &mut Context<'_>,
-        data: &[u8],
-    ) -> Poll<io::Result<usize>> {
-        let polled = Pin::new(&mut self.stream).poll_write(cx, data);
-        if matches!(polled, Poll::Ready(Ok(written)) if written > 0) {
-            self.activity.touch();
-        }
-        polled
+    ) -> Poll<Option<Result<Frame<Bytes>, axum::Error>>> {
+        Pin::new(&mut self.body).poll_frame(cx)
     }
 
-    fn poll_write_vectored(
-        mut self: Pin<&mut Self>,
-        cx: &mut Context<'_>,
-        data: &[io::IoSlice<'_>],
-    ) -> Poll<io::Result<usize>> {
-        let polled = Pin::new(&mut self.stream).poll_write_vectored(cx, data);
-        if matches!(polled, Poll::Ready(Ok(written)) if written > 0) {
-            self.activity.touch();
-        }
-        polled
+    fn is_end_stream(&self) -> bool {
+        self.body.is_end_stream()
     }
 
-    fn is_write_vectored(&self) -> bool {
-        self.stream.is_write_vectored()
-    }
-
-    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.stream).poll_flush(cx)
-    }
-
-    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.stream).poll_shutdown(cx)
+    fn size_hint(&self) -> SizeHint {
+        self.body.size_hint()
     }
 }

@@ -124,3 +124,43 @@ async fn event_streams_over_their_cap_get_503_with_retry_after() {
         .unwrap();
     app.stop().await;
 }
+
+#[tokio::test]
+async fn a_keep_alive_connection_is_closed_once_idle_after_its_request() {
+    let app = spawn_app_with(|config| config.idle_timeout_seconds = 0.5).await;
+    let mut stream = TcpStream::connect(app.address).await.unwrap();
+    stream
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .unwrap();
+    let mut buffer = [0u8; 1024];
+    let read = stream.read(&mut buffer).await.unwrap();
+    assert!(
+        buffer[..read].starts_with(b"HTTP/1.1 200"),
+        "{:?}",
+        &buffer[..read]
+    );
+    let waited = time_until_closed(&mut stream, Duration::from_secs(5)).await;
+    assert!(waited >= Duration::from_millis(400), "{waited:?}");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_stream_longer_than_the_idle_timeout_is_not_cut() {
+    let app = spawn_app_with(|config| config.idle_timeout_seconds = 0.3).await;
+    let id = app.submit(&slow_run()).await;
+    let start = Instant::now();
+    let events = app
+        .get(&format!("/v1/runs/{id}/events"))
+        .await
+        .text()
+        .await
+        .expect("the whole stream");
+    assert!(
+        start.elapsed() > Duration::from_millis(600),
+        "{:?}",
+        start.elapsed()
+    );
+    assert!(events.contains("\"status\":\"done\""), "{events}");
+    app.stop().await;
+}
