@@ -105,7 +105,7 @@ pub struct Config {
     #[arg(long, env = "ROVLAB_RATE_LIMIT_PER_SECOND", default_value_t = 0.0)]
     pub rate_limit_per_second: f64,
 
-    /// Requests a client may make in a burst above its rate (the token bucket's size).
+    /// Requests a client may make at once above its rate (the burst of its allowance).
     #[arg(long, env = "ROVLAB_RATE_LIMIT_BURST", default_value_t = 100)]
     pub rate_limit_burst: u32,
 
@@ -127,7 +127,8 @@ pub struct Config {
     )]
     pub header_read_timeout_seconds: f64,
 
-    /// A connection on which no byte moves either way for this long is closed (s).
+    /// A connection that carries no request for this long is closed (s); a request lasts until
+    /// its response body ends.
     #[arg(long, env = "ROVLAB_IDLE_TIMEOUT_SECONDS", default_value_t = 90.0)]
     pub idle_timeout_seconds: f64,
 
