@@ -19,6 +19,9 @@ use crate::clock::now_ms;
 pub use crate::domain::{RunOutcome, RunStatus};
 use crate::trace_codec::EncodedTrace;
 
+mod edits;
+pub use edits::{DeletedRun, Patch};
+
 pub type DbResult<T> = Result<T, sqlx::Error>;
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");

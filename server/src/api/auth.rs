@@ -2,8 +2,8 @@
 //! of REST and gRPC alike.
 //!
 //! Tokens are kept only as SHA-256 digests and compared in constant time; the token itself is
-//! never stored, logged or echoed. Writes (REST POST, gRPC `SubmitRun`, `CancelRun`,
-//! `SubmitExperiment`) need a token whenever tokens are configured; reads need one with
+//! never stored, logged or echoed. Writes (REST POST, PATCH, DELETE, gRPC `SubmitRun`,
+//! `CancelRun`, `SubmitExperiment`, `Delete*`, `Update*`) need a token whenever tokens are configured; reads need one with
 //! `--auth-reads`. Liveness, readiness, the OpenAPI document, the dashboard page, gRPC health and
 //! reflection stay open, so probes and tooling work without credentials.
 
@@ -155,7 +155,15 @@ pub enum Access {
 }
 
 /// gRPC methods of `rovlab.v1.Experiments` that change state.
-const GRPC_WRITES: [&str; 3] = ["SubmitRun", "CancelRun", "SubmitExperiment"];
+const GRPC_WRITES: [&str; 7] = [
+    "SubmitRun",
+    "CancelRun",
+    "SubmitExperiment",
+    "DeleteRun",
+    "DeleteExperiment",
+    "UpdateRun",
+    "UpdateExperiment",
+];
 
 pub fn classify(method: &Method, path: &str) -> Access {
     if let Some(call) = path.strip_prefix("/rovlab.v1.Experiments/") {

@@ -8,6 +8,7 @@ use tonic::{Request, Response, Status};
 use rovlab_sim::experiment::table::Units;
 
 use super::error::to_status;
+use super::grpc_edits as edits;
 use crate::domain::{RunOutcome, RunStatus};
 use crate::pb;
 use crate::service::{
@@ -457,6 +458,45 @@ impl pb::experiments_server::Experiments for GrpcApi {
             experiments: page.items.into_iter().map(experiment_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),
         }))
+    }
+
+    async fn delete_run(
+        &self,
+        request: Request<pb::DeleteRunRequest>,
+    ) -> Result<Response<pb::Deleted>, Status> {
+        let deleted = self.service.delete_run(&request.into_inner().id).await;
+        edits::deleted(deleted)
+    }
+
+    async fn delete_experiment(
+        &self,
+        request: Request<pb::DeleteExperimentRequest>,
+    ) -> Result<Response<pb::Deleted>, Status> {
+        let deleted = self
+            .service
+            .delete_experiment(&request.into_inner().id)
+            .await;
+        edits::deleted(deleted)
+    }
+
+    async fn update_run(
+        &self,
+        request: Request<pb::UpdateRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        let message = request.into_inner();
+        let edit = edits::edit(message.name, message.tags);
+        let run = self.service.edit_run(&message.id, edit).await;
+        Ok(Response::new(run_pb(run.map_err(to_status)?)))
+    }
+
+    async fn update_experiment(
+        &self,
+        request: Request<pb::UpdateExperimentRequest>,
+    ) -> Result<Response<pb::Experiment>, Status> {
+        let message = request.into_inner();
+        let edit = edits::edit(message.name, message.tags);
+        let experiment = self.service.edit_experiment(&message.id, edit).await;
+        Ok(Response::new(experiment_pb(experiment.map_err(to_status)?)))
     }
 }
 

@@ -2,9 +2,11 @@
 
 pub mod auth;
 pub mod dashboard;
+pub mod edits;
 pub mod error;
 pub mod figures;
 pub mod grpc;
+mod grpc_edits;
 pub mod rate_limit;
 pub mod rest;
 

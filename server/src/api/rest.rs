@@ -69,12 +69,13 @@ pub fn router(service: Service) -> Router {
     paths(
         submit_run, list_runs, get_run, cancel_run, run_events, run_metrics, run_trace, run_series, submit_experiment,
         list_experiments, get_experiment, experiment_table, compare, healthz, readyz, prometheus,
-        super::figures::run_figure, super::figures::experiment_figure, super::figures::compare_figure
+        super::figures::run_figure, super::figures::experiment_figure, super::figures::compare_figure,
+        super::edits::delete_run, super::edits::edit_run, super::edits::delete_experiment, super::edits::edit_experiment
     ),
     modifiers(&CommonResponses),
     components(schemas(
         SseRunEvent, RunRequest, ExperimentRequest, Submitted, SubmittedExperiment, RunView, ExperimentView, MetricsView,
-        RunEvent, Problem, TableJson, TraceJson, SeriesView, Page<RunView>, Page<ExperimentView>
+        RunEvent, Problem, crate::service::Deleted, crate::service::EditRequest, TableJson, TraceJson, SeriesView, Page<RunView>, Page<ExperimentView>
     ))
 )]
 pub struct ApiDoc;
@@ -179,7 +180,7 @@ impl FromRequest<Service> for JsonBody {
 }
 
 /// Deserialises a JSON value into `T`; a mismatch names the JSON path.
-fn from_value<T: DeserializeOwned>(value: serde_json::Value) -> Result<T, ServiceError> {
+pub(super) fn from_value<T: DeserializeOwned>(value: serde_json::Value) -> Result<T, ServiceError> {
     serde_path_to_error::deserialize(value).map_err(|error| {
         let path = error.path().to_string();
         ServiceError::invalid(

@@ -4,6 +4,7 @@
 //! [`request`], once. The service knows the workers only through the [`Registry`] of runs they
 //! are simulating and the [`Telemetry`] they record into.
 
+mod edits;
 mod error;
 pub mod events;
 mod experiments;
@@ -17,6 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use tokio::sync::{Notify, watch};
 
+pub use edits::{Deleted, EditRequest};
 pub use error::ServiceError;
 pub use events::{EventBus, RunEvent};
 pub use experiments::ComparisonRequest;

@@ -2,6 +2,7 @@
 
 mod auth;
 mod durability;
+mod edits;
 mod experiments;
 mod figures;
 mod grpc;
