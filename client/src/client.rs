@@ -221,6 +221,52 @@ impl Client {
         Ok(response.map_err(|status| self.status(status))?.into_inner())
     }
 
+    /// Deletes a run (cancelling it first if it is queued or running) with its results.
+    pub async fn delete_run(&self, id: &str) -> Result<pb::Deleted, ClientError> {
+        let request = pb::DeleteRunRequest { id: id.to_owned() };
+        let response = self.grpc.clone().delete_run(request).await;
+        Ok(response.map_err(|status| self.status(status))?.into_inner())
+    }
+
+    /// Deletes an experiment and its runs.
+    pub async fn delete_experiment(&self, id: &str) -> Result<pb::Deleted, ClientError> {
+        let request = pb::DeleteExperimentRequest { id: id.to_owned() };
+        let response = self.grpc.clone().delete_experiment(request).await;
+        Ok(response.map_err(|status| self.status(status))?.into_inner())
+    }
+
+    /// Renames or retags a run; `None` leaves a field as it is, `tags` replaces the set.
+    pub async fn update_run(
+        &self,
+        id: &str,
+        name: Option<String>,
+        tags: Option<Vec<String>>,
+    ) -> Result<pb::Run, ClientError> {
+        let request = pb::UpdateRunRequest {
+            id: id.to_owned(),
+            name,
+            tags: tags.map(|tags| pb::TagList { tags }),
+        };
+        let response = self.grpc.clone().update_run(request).await;
+        Ok(response.map_err(|status| self.status(status))?.into_inner())
+    }
+
+    /// Renames or retags an experiment (not its runs).
+    pub async fn update_experiment(
+        &self,
+        id: &str,
+        name: Option<String>,
+        tags: Option<Vec<String>>,
+    ) -> Result<pb::Experiment, ClientError> {
+        let request = pb::UpdateExperimentRequest {
+            id: id.to_owned(),
+            name,
+            tags: tags.map(|tags| pb::TagList { tags }),
+        };
+        let response = self.grpc.clone().update_experiment(request).await;
+        Ok(response.map_err(|status| self.status(status))?.into_inner())
+    }
+
     /// The progress and status of a run, streamed until it ends.
     pub async fn watch_run(&self, id: &str) -> Result<RunEvents, ClientError> {
         let request = pb::WatchRunRequest { id: id.to_owned() };

@@ -415,3 +415,70 @@ fn the_server_flag_overrides_the_environment() {
     let line = failed_with_one_line(output);
     assert!(line.contains(&down), "{line}");
 }
+
+#[test]
+fn a_run_is_renamed_retagged_and_deleted() {
+    let server = spawn_server();
+    let id = finished_pid_run(&server);
+    let renamed = succeeded(rovlab(&server, &["rename", &id, "baseline"]));
+    assert_eq!(renamed.trim(), format!("{id}: baseline"));
+    let tagged = succeeded(rovlab(
+        &server,
+        &["tag", &id, "--add", "kept", "--remove", "cli-test"],
+    ));
+    assert_eq!(tagged.trim(), format!("{id}: kept"));
+    let listed = succeeded(rovlab(&server, &["runs", "--tag", "kept"]));
+    assert!(listed.contains(&id), "{listed}");
+    assert!(!succeeded(rovlab(&server, &["runs", "--tag", "cli-test"])).contains(&id));
+
+    let deleted = succeeded(rovlab(&server, &["delete", &id]));
+    assert_eq!(deleted.trim(), format!("deleted run {id}"));
+    let line = failed_with_one_line(rovlab(&server, &["show", &id]));
+    assert!(line.contains(&id), "{line}");
+    let line = failed_with_one_line(rovlab(&server, &["delete", &id]));
+    assert!(line.contains("no run or experiment"), "{line}");
+    assert!(line.contains(&id), "{line}");
+}
+
+#[test]
+fn an_experiment_is_renamed_and_deleted_with_its_runs_while_they_run() {
+    use std::io::{BufRead, BufReader};
+    let server = spawn_server();
+    // `rovlab paper` names its experiment on stderr, then follows the runs.
+    let mut paper = Command::new(env!("CARGO_BIN_EXE_rovlab"))
+        .env("ROVLAB_SERVER", &server.url)
+        .arg("paper")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("rovlab paper starts");
+    let mut first = String::new();
+    BufReader::new(paper.stderr.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    let _ = paper.kill();
+    let _ = paper.wait();
+    let experiment = first
+        .strip_prefix("experiment ")
+        .and_then(|rest| rest.split(':').next())
+        .unwrap_or_else(|| panic!("an experiment id in {first:?}"))
+        .to_owned();
+
+    let renamed = succeeded(rovlab(&server, &["rename", &experiment, "table one"]));
+    assert_eq!(renamed.trim(), format!("{experiment}: table one"));
+    let tagged = succeeded(rovlab(&server, &["tag", &experiment, "paper", "cli"]));
+    assert_eq!(tagged.trim(), format!("{experiment}: paper, cli"));
+    let runs = succeeded(rovlab(&server, &["runs", "--experiment", &experiment]));
+    assert_eq!(runs.lines().count(), 6, "a header and five runs: {runs}");
+
+    let deleted = succeeded(rovlab(&server, &["delete", &experiment]));
+    assert_eq!(
+        deleted.trim(),
+        format!("deleted experiment {experiment} and its 5 runs")
+    );
+    let runs = succeeded(rovlab(&server, &["runs", "--experiment", &experiment]));
+    assert!(runs.lines().count() <= 1, "no runs left: {runs}");
+    let line = failed_with_one_line(rovlab(&server, &["table", &experiment]));
+    assert!(line.contains(&experiment), "{line}");
+}

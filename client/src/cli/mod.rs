@@ -1,6 +1,7 @@
 //! The command line: arguments and dispatch. Each command lives in `commands`.
 
 mod commands;
+mod edit;
 mod plot;
 mod progress;
 mod text;
@@ -45,6 +46,13 @@ pub enum Command {
     Plot(PlotArgs),
     /// Cancel a queued or running run.
     Cancel(CancelArgs),
+    /// Delete runs or experiments with everything stored about them (an experiment's runs go
+    /// with it; queued and running runs are cancelled first).
+    Delete(DeleteArgs),
+    /// Rename a run or an experiment.
+    Rename(RenameArgs),
+    /// Set, add or remove the tags of a run or an experiment.
+    Tag(TagArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -184,6 +192,40 @@ pub struct CancelArgs {
     pub run: String,
 }
 
+#[derive(Debug, clap::Args)]
+pub struct DeleteArgs {
+    /// Run or experiment ids.
+    #[arg(value_name = "RUN|EXPERIMENT", required = true, num_args = 1..)]
+    pub ids: Vec<String>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RenameArgs {
+    /// A run or experiment id.
+    #[arg(value_name = "RUN|EXPERIMENT")]
+    pub id: String,
+    /// The new name ("" clears it).
+    pub name: String,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct TagArgs {
+    /// A run or experiment id.
+    #[arg(value_name = "RUN|EXPERIMENT")]
+    pub id: String,
+    /// The new tags, replacing the old ones.
+    pub tags: Vec<String>,
+    /// Add this tag; repeat for several.
+    #[arg(long)]
+    pub add: Vec<String>,
+    /// Remove this tag; repeat for several.
+    #[arg(long)]
+    pub remove: Vec<String>,
+    /// Remove every tag (then --add, if given).
+    #[arg(long, conflicts_with = "tags")]
+    pub clear: bool,
+}
+
 /// Runs one command against the server.
 pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let client = Client::connect(&cli.server).await?;
@@ -197,5 +239,8 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Trace(arguments) => commands::trace(&client, arguments).await,
         Command::Plot(arguments) => plot::plot(&client, arguments).await,
         Command::Cancel(arguments) => commands::cancel(&client, arguments).await,
+        Command::Delete(arguments) => edit::delete(&client, arguments).await,
+        Command::Rename(arguments) => edit::rename(&client, arguments).await,
+        Command::Tag(arguments) => edit::tag(&client, arguments).await,
     }
 }
