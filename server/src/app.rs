@@ -17,6 +17,7 @@ use crate::config::Config;
 use crate::queue;
 use crate::run_control::StopReason;
 use crate::service::Service;
+use crate::storage::{FAULT_LOG_INTERVAL, Throttle, warn_fault};
 use crate::store::Store;
 use crate::worker::{self, Phase, WorkerContext};
 
@@ -245,14 +246,41 @@ async fn reap_periodically(service: Service, mut phase: watch::Receiver<Phase>) 
             _ = tick.tick() => {}
             _ = phase.changed() => return,
         }
-        match queue::reap_expired(service.store(), service.config().max_attempts).await {
-            Ok(reaped) if !reaped.is_empty() => {
-                info!(requeued = ?reaped.requeued, failed = ?reaped.failed, "expired leases returned to the queue");
-                service.telemetry().runs_requeued(reaped.requeued.len());
+        reap_once(&service).await;
+    }
+}
+
+/// One log line per interval for a failing reaper or checkpointer (a full disk fails them all).
+static REAP_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
+static CHECKPOINT_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
+/// A storage fault seen this recently is named in the error of runs the reaper fails.
+const FAULT_NOTE_WINDOW: Duration = Duration::from_secs(600);
+
+/// Refunds the attempts of runs whose results the storage refused (see
+/// `worker::store_until_lease_ends`), then returns expired leases to the queue.
+async fn reap_once(service: &Service) {
+    let store = service.store();
+    let health = store.health();
+    let fault = health.fault_within(FAULT_NOTE_WINDOW);
+    let lost = health.take_lost();
+    if !lost.is_empty() {
+        let cause = fault.as_deref().unwrap_or("the store refused its writes");
+        match queue::refund_attempts(store, &lost, cause).await {
+            Ok(later) => later.iter().for_each(|token| health.note_lost(token)),
+            Err(error) => {
+                lost.iter().for_each(|token| health.note_lost(token));
+                return warn_fault(&REAP_LOG, health, "refunding attempts", &error);
             }
-            Ok(_) => {}
-            Err(error) => warn!(%error, "re-queueing expired leases failed"),
         }
+    }
+    let note = fault.map(|cause| format!("; the last storage fault: {cause}"));
+    match queue::reap_expired_noting(store, service.config().max_attempts, note.as_deref()).await {
+        Ok(reaped) if !reaped.is_empty() => {
+            info!(requeued = ?reaped.requeued, failed = ?reaped.failed, "expired leases returned to the queue");
+            service.telemetry().runs_requeued(reaped.requeued.len());
+        }
+        Ok(_) => {}
+        Err(error) => warn_fault(&REAP_LOG, health, "re-queueing expired leases", &error),
     }
 }
 
@@ -268,7 +296,12 @@ async fn checkpoint_periodically(store: Store, mut phase: watch::Receiver<Phase>
             _ = phase.changed() => return,
         }
         if let Err(error) = store.checkpoint().await {
-            warn!(%error, "checkpointing the WAL failed");
+            warn_fault(
+                &CHECKPOINT_LOG,
+                store.health(),
+                "checkpointing the WAL",
+                &error,
+            );
         }
     }
 }

@@ -13,6 +13,7 @@ pub mod domain;
 pub mod queue;
 pub mod run_control;
 pub mod service;
+pub mod storage;
 pub mod store;
 pub mod telemetry;
 pub mod trace_codec;

@@ -213,13 +213,64 @@ pub async fn release(store: &Store, claim: &Claim) -> DbResult<bool> {
 /// Returns runs whose lease expired (their worker died or hung) to the queue; a run claimed
 /// `max_attempts` times is marked failed instead, and one whose cancellation was asked, cancelled.
 pub async fn reap_expired(store: &Store, max_attempts: u32) -> DbResult<Reaped> {
+    reap_expired_noting(store, max_attempts, None).await
+}
+
+/// Takes back the attempt of claims that lapsed because the storage refused their writes (their
+/// worker could not renew, or could not store the result before the lease ended): the storage
+/// failed, not the run. Only claims whose lease has expired are changed (the reaper re-queues
+/// them next), with `cause` as their error until they run again. Returns the claim tokens to
+/// look at again later: those still held under a live lease.
+pub async fn refund_attempts(
+    store: &Store,
+    tokens: &[String],
+    cause: &str,
+) -> DbResult<Vec<String>> {
+    let now = now_ms();
+    let error = format!("its worker could not write to the database ({cause}); queued again");
+    let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    let mut later = Vec::new();
+    for token in tokens {
+        let refunded = sqlx::query(
+            "UPDATE runs SET attempts = MAX(attempts - 1, 0), error = ? \
+             WHERE claim_token = ? AND status = 'running' AND lease_expires_ms < ?",
+        )
+        .bind(&error)
+        .bind(token)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if refunded == 0 {
+            let held: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM runs WHERE claim_token = ? AND status = 'running'",
+            )
+            .bind(token)
+            .fetch_one(&mut *tx)
+            .await?;
+            if held > 0 {
+                later.push(token.clone());
+            }
+        }
+    }
+    tx.commit().await?;
+    Ok(later)
+}
+
+/// [`reap_expired`], with `note` appended to the error of runs marked failed (the last storage
+/// fault, which may be why their workers stopped renewing).
+pub async fn reap_expired_noting(
+    store: &Store,
+    max_attempts: u32,
+    note: Option<&str>,
+) -> DbResult<Reaped> {
     let now = now_ms();
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let rows = sqlx::query(
         "UPDATE runs SET \
            status = CASE WHEN cancel_requested = 1 THEN 'cancelled' WHEN attempts >= ?1 THEN 'failed' ELSE 'queued' END, \
            error = CASE WHEN cancel_requested = 0 AND attempts >= ?1 \
-                   THEN 'its worker stopped renewing its lease ' || attempts || ' times' ELSE error END, \
+                   THEN 'its worker stopped renewing its lease ' || attempts || ' times' || COALESCE(?3, '') ELSE error END, \
            finished_ms = CASE WHEN cancel_requested = 1 OR attempts >= ?1 THEN ?2 ELSE NULL END, \
            progress = 0, claim_token = NULL, lease_expires_ms = NULL \
          WHERE status = 'running' AND lease_expires_ms < ?2 \
@@ -227,6 +278,7 @@ pub async fn reap_expired(store: &Store, max_attempts: u32) -> DbResult<Reaped> 
     )
     .bind(i64::from(max_attempts))
     .bind(now)
+    .bind(note)
     .fetch_all(&mut *tx)
     .await?;
     tx.commit().await?;

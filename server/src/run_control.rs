@@ -23,6 +23,8 @@ pub struct RunControl {
     stop: AtomicU8,
     /// Bits of the latest progress (0 to 1) as `f64`.
     progress: AtomicU64,
+    /// Why the result is not stored yet, while its worker retries (a full disk, ...).
+    storage_error: Mutex<Option<String>>,
 }
 
 impl RunControl {
@@ -30,7 +32,16 @@ impl RunControl {
         RunControl {
             stop: AtomicU8::new(0),
             progress: AtomicU64::new(0f64.to_bits()),
+            storage_error: Mutex::new(None),
         }
+    }
+
+    pub(crate) fn set_storage_error(&self, error: Option<String>) {
+        *self.storage_error.lock().expect("control lock") = error;
+    }
+
+    pub fn storage_error(&self) -> Option<String> {
+        self.storage_error.lock().expect("control lock").clone()
     }
 
     pub fn request_stop(&self, reason: StopReason) {
@@ -84,6 +95,15 @@ impl Registry {
             .expect("registry lock")
             .get(id)
             .map(|control| control.progress())
+    }
+
+    /// Why a local run's result is not stored yet, while its worker retries.
+    pub fn storage_error(&self, id: &str) -> Option<String> {
+        self.runs
+            .lock()
+            .expect("registry lock")
+            .get(id)
+            .and_then(|control| control.storage_error())
     }
 
     /// Asks a local run to stop as cancelled; a no-op for runs not simulating here.

@@ -17,9 +17,11 @@ use sqlx::{QueryBuilder, Row, Sqlite};
 
 use crate::clock::now_ms;
 pub use crate::domain::{RunOutcome, RunStatus};
+use crate::storage::StorageHealth;
 use crate::trace_codec::EncodedTrace;
 
 mod edits;
+mod probe;
 pub use edits::{DeletedRun, Patch};
 
 pub type DbResult<T> = Result<T, sqlx::Error>;
@@ -31,6 +33,7 @@ pub struct Store {
     writer: SqlitePool,
     reader: SqlitePool,
     checkpointer: SqlitePool,
+    health: std::sync::Arc<StorageHealth>,
 }
 
 /// A stored run.
@@ -259,6 +262,7 @@ impl Store {
             writer,
             reader,
             checkpointer,
+            health: std::sync::Arc::new(StorageHealth::new(path)),
         })
     }
 

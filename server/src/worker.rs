@@ -22,6 +22,7 @@ use crate::domain::{RunOutcome, RunStatus};
 use crate::queue::{self, Claim, EncodedSeries, FinishedRun, Renewal};
 use crate::run_control::{Registry, RunControl, StopReason};
 use crate::service::events::{EventBus, RunEvent};
+use crate::storage::{FAULT_LOG_INTERVAL, Throttle, fault_cause, warn_fault};
 use crate::store::{MetricRow, Store};
 use crate::telemetry::Telemetry;
 use crate::trace_codec::{DEFAULT_CHUNK_ROWS, encode_chunk, encode_trace};
@@ -54,6 +55,14 @@ pub enum Phase {
 const IDLE_POLL: Duration = Duration::from_millis(500);
 /// Progress is published at most this often per run (plus at every whole percent).
 const PROGRESS_INTERVAL: Duration = Duration::from_millis(100);
+/// First and longest wait between attempts to store a result the store refused.
+const STORE_RETRY_FIRST: Duration = Duration::from_millis(250);
+const STORE_RETRY_MAX: Duration = Duration::from_secs(5);
+
+/// One log line per interval for each kind of failing write, however many workers hit it.
+static CLAIM_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
+static RENEW_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
+static STORE_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
 
 /// One worker: claims and runs until the phase leaves `Running`.
 pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::Receiver<Phase>) {
@@ -76,7 +85,7 @@ pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::
                 }
             }
             Err(error) => {
-                warn!(worker = index, %error, "claiming a run failed");
+                warn_fault(&CLAIM_LOG, context.store.health(), "claiming a run", &error);
                 tokio::time::sleep(Duration::from_secs(1)).await;
             }
         }
@@ -105,8 +114,9 @@ async fn execute(context: &WorkerContext, claim: Claim) {
     let control = context.running.insert(&claim.run_id);
     context.events.publish(running_event(&claim, 0.0));
     info!("run started");
+    let mut lease_until = Instant::now() + context.lease;
     let simulation = spawn_simulation(context, &claim, control.clone());
-    let joined = renew_until_done(context, &claim, &control, simulation).await;
+    let joined = renew_until_done(context, &claim, &control, simulation, &mut lease_until).await;
     match settle(joined, &control) {
         Settled::Discard => warn!("lease lost: the result is discarded"),
         Settled::HandBack => match queue::release(&context.store, &claim).await {
@@ -115,7 +125,9 @@ async fn execute(context: &WorkerContext, claim: Claim) {
                 warn!(%error, "handing a run back failed; its lease will expire")
             }
         },
-        Settled::Store(finished) => store_result(context, &claim, &finished).await,
+        Settled::Store(finished) => {
+            store_until_lease_ends(context, &claim, &finished, &control, lease_until).await
+        }
     }
     context.running.remove(&claim.run_id);
 }
@@ -235,13 +247,14 @@ fn progress_reporter<'a>(
     }
 }
 
-/// Renews the lease every third of it until the simulation ends; a lost lease or a cancellation
-/// seen in the database asks the simulation to stop.
+/// Renews the lease every third of it until the simulation ends, moving `lease_until` on with
+/// each renewal; a lost lease or a cancellation seen in the database asks the simulation to stop.
 async fn renew_until_done(
     context: &WorkerContext,
     claim: &Claim,
     control: &RunControl,
     simulation: tokio::task::JoinHandle<Simulated>,
+    lease_until: &mut Instant,
 ) -> Result<Simulated, JoinError> {
     let mut simulation = std::pin::pin!(simulation);
     let lease = context.lease;
@@ -250,12 +263,42 @@ async fn renew_until_done(
     loop {
         tokio::select! {
             joined = &mut simulation => break joined,
-            _ = renew.tick() => match queue::renew(&context.store, claim, lease, control.progress()).await {
-                Ok(Renewal::Renewed { cancel_requested: true }) => control.request_stop(StopReason::Cancelled),
-                Ok(Renewal::Renewed { .. }) => {}
-                Ok(Renewal::Lost) => control.request_stop(StopReason::LeaseLost),
-                Err(error) => warn!(%error, "renewing a lease failed"),
+            _ = renew.tick() => match renew_once(context, claim, control, lease_until).await {
+                Some(Renewal::Renewed { cancel_requested: true }) => control.request_stop(StopReason::Cancelled),
+                Some(Renewal::Lost) => control.request_stop(StopReason::LeaseLost),
+                _ => {}
             },
+        }
+    }
+}
+
+/// One renewal: on success `lease_until` moves on; a failure is logged (rate-limited) and `None`.
+async fn renew_once(
+    context: &WorkerContext,
+    claim: &Claim,
+    control: &RunControl,
+    lease_until: &mut Instant,
+) -> Option<Renewal> {
+    let asked = Instant::now();
+    match queue::renew(&context.store, claim, context.lease, control.progress()).await {
+        Ok(renewal) => {
+            if let Renewal::Renewed { .. } = renewal {
+                *lease_until = asked + context.lease;
+            }
+            Some(renewal)
+        }
+        Err(error) => {
+            // Should the lease lapse for this, the attempt is given back (`queue::refund_attempts`).
+            if fault_cause(&error).is_some() {
+                context.store.health().note_lost(&claim.token);
+            }
+            warn_fault(
+                &RENEW_LOG,
+                context.store.health(),
+                "renewing a lease",
+                &error,
+            );
+            None
         }
     }
 }
@@ -302,10 +345,52 @@ fn panic_message(join_error: JoinError) -> String {
     }
 }
 
-/// Stores an ended run's result (if the claim is still ours), counts it and announces it.
-async fn store_result(context: &WorkerContext, claim: &Claim, finished: &FinishedRun) {
-    match queue::finish(&context.store, claim, finished).await {
-        Ok(true) => {
+/// Stores an ended run's result, retrying with backoff while the store refuses it (a full disk)
+/// and renewing the lease meanwhile when the store allows; the attempt is not spent. At the end
+/// of the lease the result is given up and the run noted, so the reaper re-queues it without
+/// counting the attempt. The cause shows in the run's `error` while it lasts.
+async fn store_until_lease_ends(
+    context: &WorkerContext,
+    claim: &Claim,
+    finished: &FinishedRun,
+    control: &RunControl,
+    mut lease_until: Instant,
+) {
+    let mut wait = STORE_RETRY_FIRST;
+    loop {
+        let error = match queue::finish(&context.store, claim, finished).await {
+            Ok(stored) => return announce_stored(context, claim, finished, stored),
+            Err(error) => error,
+        };
+        let cause = fault_cause(&error).unwrap_or_else(|| error.to_string());
+        control.set_storage_error(Some(format!(
+            "its result is not stored yet ({cause}); retrying"
+        )));
+        warn_fault(
+            &STORE_LOG,
+            context.store.health(),
+            "storing a result",
+            &error,
+        );
+        if Instant::now() + wait >= lease_until
+            || control.stop_reason() == Some(StopReason::Shutdown)
+        {
+            context.store.health().note_lost(&claim.token);
+            warn!(%cause, "the result could not be stored before the lease ended; the run will rerun");
+            return;
+        }
+        tokio::time::sleep(wait).await;
+        wait = (wait * 2).min(STORE_RETRY_MAX);
+        if let Some(Renewal::Lost) = renew_once(context, claim, control, &mut lease_until).await {
+            return warn!("lease lost while storing: the result is discarded");
+        }
+    }
+}
+
+/// Counts and announces a stored result (`stored` false: the claim was no longer current).
+fn announce_stored(context: &WorkerContext, claim: &Claim, finished: &FinishedRun, stored: bool) {
+    match stored {
+        true => {
             context
                 .telemetry
                 .run_finished(finished.status, finished.wall_time_s);
@@ -322,11 +407,8 @@ async fn store_result(context: &WorkerContext, claim: &Claim, finished: &Finishe
                 ..running_event(claim, finished.progress)
             });
         }
-        Ok(false) => {
+        false => {
             warn!("the claim was no longer current: the result is discarded")
-        }
-        Err(error) => {
-            warn!(%error, "storing a result failed; its lease will expire and it will rerun")
         }
     }
 }

@@ -48,7 +48,9 @@ impl ApiError {
             }
             ServiceError::Unauthenticated { .. } => StatusCode::UNAUTHORIZED,
             ServiceError::Forbidden { .. } => StatusCode::FORBIDDEN,
-            ServiceError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+            ServiceError::Unavailable | ServiceError::StorageUnavailable { .. } => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
             ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -66,6 +68,7 @@ impl ApiError {
             ServiceError::Unauthenticated { .. } => "unauthenticated",
             ServiceError::Forbidden { .. } => "forbidden",
             ServiceError::Unavailable => "shutting-down",
+            ServiceError::StorageUnavailable { .. } => "storage-unavailable",
             ServiceError::Internal(_) => "internal",
         };
         Problem {
@@ -126,7 +129,7 @@ pub fn to_status(error: ServiceError) -> tonic::Status {
         }
         ServiceError::Unauthenticated { .. } => Code::Unauthenticated,
         ServiceError::Forbidden { .. } => Code::PermissionDenied,
-        ServiceError::Unavailable => Code::Unavailable,
+        ServiceError::Unavailable | ServiceError::StorageUnavailable { .. } => Code::Unavailable,
         ServiceError::Internal(message) => {
             error!(%message, "internal error");
             Code::Internal

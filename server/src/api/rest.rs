@@ -117,7 +117,10 @@ impl utoipa::Modify for CommonResponses {
                 "429",
                 "The client is over its rate limit, or the queue is full; see Retry-After",
             ),
-            ("503", "The server is shutting down"),
+            (
+                "503",
+                "The server is shutting down, or its storage fails (a full disk); see Retry-After",
+            ),
         ];
         for item in openapi.paths.paths.values_mut() {
             for operation in [
@@ -735,7 +738,8 @@ async fn healthz() -> &'static str {
     "ok\n"
 }
 
-/// Readiness: the database answers and the server is not shutting down.
+/// Readiness: the database answers and takes a write, its file is the one opened, the disk has
+/// room, no storage fault was seen in the last seconds, and the server is not shutting down.
 #[utoipa::path(get, path = "/readyz", responses((status = 200, description = "ready", content_type = "text/plain", body = String), (status = 503, body = Problem, content_type = "application/problem+json")))]
 async fn readyz(State(service): State<Service>) -> ApiResult<&'static str> {
     service.ready().await?;

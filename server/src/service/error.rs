@@ -33,6 +33,10 @@ pub enum ServiceError {
     /// Shutting down. REST 503, gRPC UNAVAILABLE.
     #[error("the server is shutting down")]
     Unavailable,
+    /// The storage fails (a full disk, an I/O error, the database file gone). REST 503 with
+    /// Retry-After, gRPC UNAVAILABLE with `retry-after`.
+    #[error("storage unavailable: {cause}; retry in {retry_after_s} s")]
+    StorageUnavailable { cause: String, retry_after_s: u64 },
     /// A bug or a database failure. REST 500, gRPC INTERNAL. The message is logged, not shown.
     #[error("internal error")]
     Internal(String),
@@ -84,7 +88,8 @@ impl ServiceError {
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
             ServiceError::QueueFull { retry_after_s, .. }
-            | ServiceError::RateLimited { retry_after_s } => Some(*retry_after_s),
+            | ServiceError::RateLimited { retry_after_s }
+            | ServiceError::StorageUnavailable { retry_after_s, .. } => Some(*retry_after_s),
             _ => None,
         }
     }
@@ -103,9 +108,23 @@ impl ServiceError {
     }
 }
 
+impl ServiceError {
+    pub fn storage(cause: impl Into<String>) -> Self {
+        ServiceError::StorageUnavailable {
+            cause: cause.into(),
+            retry_after_s: crate::storage::STORAGE_RETRY_AFTER_S,
+        }
+    }
+}
+
+/// A storage fault (full disk, I/O error, busy database) is worth retrying: 503; anything else
+/// is a bug: 500.
 impl From<sqlx::Error> for ServiceError {
     fn from(error: sqlx::Error) -> Self {
-        ServiceError::Internal(format!("database: {error}"))
+        match crate::storage::fault_cause(&error) {
+            Some(cause) => ServiceError::storage(cause),
+            None => ServiceError::Internal(format!("database: {error}")),
+        }
     }
 }
 

@@ -25,7 +25,7 @@ impl Service {
         &self,
         request: ExperimentRequest,
     ) -> Result<SubmittedExperiment, ServiceError> {
-        self.check_accepting()?;
+        self.check_writable()?;
         let name = request.name.clone().unwrap_or_default();
         request::validate_name(&name, "name")?;
         request::validate_tags(&request.tags, "tags")?;

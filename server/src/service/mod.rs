@@ -166,10 +166,36 @@ impl Service {
         }
     }
 
+    /// Submissions: accepting, and the storage has room (see [`Self::check_storage`]).
+    fn check_writable(&self) -> Result<(), ServiceError> {
+        self.check_accepting()?;
+        self.check_storage()
+    }
+
+    /// Ready: accepting, and the storage takes writes (see [`Self::check_storage`]).
     pub async fn ready(&self) -> Result<(), ServiceError> {
         self.check_accepting()?;
         self.inner.store.ping().await?;
+        self.check_storage()?;
+        let health = self.inner.store.health();
+        if let Some(cause) = health.fault_within(crate::storage::FAULT_MEMORY) {
+            return Err(ServiceError::storage(cause));
+        }
+        if let Err(error) = self.inner.store.probe_write().await {
+            if let Some(cause) = crate::storage::fault_cause(&error) {
+                health.record_fault(&cause);
+            }
+            return Err(error.into());
+        }
         Ok(())
+    }
+
+    /// The database file is the one opened and the disk has its reserve free; checked before
+    /// every submission, so a full disk refuses new runs (503) instead of failing accepted ones.
+    fn check_storage(&self) -> Result<(), ServiceError> {
+        let health = self.inner.store.health();
+        health.check_file().map_err(ServiceError::storage)?;
+        health.check_space().map_err(ServiceError::storage)
     }
 
     /// Prometheus text exposition of the service's counters and the queue.

@@ -58,7 +58,7 @@ impl Service {
 
     /// Queues one run; durable before it returns.
     pub async fn submit_run(&self, request: RunRequest) -> Result<Submitted, ServiceError> {
-        self.check_accepting()?;
+        self.check_writable()?;
         let resolved = request::resolve_run(&request)?;
         let name = request.name.clone().unwrap_or_default();
         request::validate_name(&name, "name")?;
@@ -135,7 +135,9 @@ impl Service {
             duration_s: run.duration_s,
             outcome_time_s: run.outcome_time_s,
             wall_time_s: run.wall_time_s,
-            error: run.error,
+            error: run
+                .error
+                .or_else(|| self.inner.running.storage_error(&run.id)),
             created_at: rfc3339(run.created_ms),
             started_at: run.started_ms.map(rfc3339),
             finished_at: run.finished_ms.map(rfc3339),

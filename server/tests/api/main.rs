@@ -4,6 +4,7 @@ mod auth;
 mod durability;
 mod edits;
 mod experiments;
+mod faults;
 mod figures;
 mod grpc;
 mod health;
