@@ -211,6 +211,13 @@ async fn a_database_deleted_under_the_server_makes_it_not_ready() {
             .contains("deleted or replaced"),
         "{body}"
     );
+    let submitted = app.post_json("/v1/runs", &paper_pid()).await;
+    assert_eq!(
+        submitted.status(),
+        503,
+        "nothing is accepted into a deleted file"
+    );
+    assert!(submitted.headers().contains_key("retry-after"));
     // A new file at the same path is not the database the server opened either.
     std::fs::write(&app.database, b"").unwrap();
     assert_eq!(app.get("/readyz").await.status(), 503);
