@@ -9,6 +9,7 @@ pub mod grpc;
 mod grpc_edits;
 pub mod rate_limit;
 pub mod rest;
+pub mod serve;
 
 use std::convert::Infallible;
 
