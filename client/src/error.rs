@@ -58,6 +58,13 @@ impl ClientError {
             tonic::Code::Unauthenticated | tonic::Code::PermissionDenied => {
                 ClientError::Unauthorized(message)
             }
+            // The server answers, but its storage fails (a full disk): not a connection problem.
+            tonic::Code::Unavailable if message.starts_with("storage unavailable") => {
+                ClientError::Server {
+                    code: "Unavailable".into(),
+                    message,
+                }
+            }
             tonic::Code::Unavailable => ClientError::Unavailable {
                 server: server.to_owned(),
                 reason: reason_of(&status, &message),
@@ -104,4 +111,22 @@ pub(crate) fn chain(error: &(dyn std::error::Error + 'static)) -> String {
 /// Collapses whitespace, so that every message stays on one line.
 pub(crate) fn one_line(text: &str) -> String {
     text.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_storage_fault_is_not_reported_as_an_unreachable_server() {
+        let status = tonic::Status::unavailable(
+            "storage unavailable: database or disk is full; retry in 5 s",
+        );
+        let error = ClientError::from_status(status, "http://127.0.0.1:8080");
+        let line = error.to_string();
+        assert!(line.contains("database or disk is full"), "{line}");
+        assert!(!line.contains("cannot reach"), "{line}");
+        let down = ClientError::from_status(tonic::Status::unavailable(""), "http://x");
+        assert!(down.to_string().contains("cannot reach"));
+    }
 }

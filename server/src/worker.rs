@@ -390,28 +390,24 @@ async fn store_until_lease_ends(
 
 /// Counts and announces a stored result (`stored` false: the claim was no longer current).
 fn announce_stored(context: &WorkerContext, claim: &Claim, finished: &FinishedRun, stored: bool) {
-    match stored {
-        true => {
-            context
-                .telemetry
-                .run_finished(finished.status, finished.wall_time_s);
-            info!(
-                status = finished.status.as_str(),
-                wall_time_s = finished.wall_time_s,
-                "run ended"
-            );
-            context.events.publish(RunEvent {
-                outcome: finished.outcome,
-                status: finished.status,
-                progress: finished.progress,
-                sim_time_s: finished.progress * claim.duration_s,
-                ..running_event(claim, finished.progress)
-            });
-        }
-        false => {
-            warn!("the claim was no longer current: the result is discarded")
-        }
+    if !stored {
+        return warn!("the claim was no longer current: the result is discarded");
     }
+    context
+        .telemetry
+        .run_finished(finished.status, finished.wall_time_s);
+    info!(
+        status = finished.status.as_str(),
+        wall_time_s = finished.wall_time_s,
+        "run ended"
+    );
+    context.events.publish(RunEvent {
+        outcome: finished.outcome,
+        status: finished.status,
+        progress: finished.progress,
+        sim_time_s: finished.progress * claim.duration_s,
+        ..running_event(claim, finished.progress)
+    });
 }
 
 /// Simulations yield the CPU to the async runtime: with as many workers as cores, a submission
