@@ -14,6 +14,7 @@ pub mod queue;
 pub mod run_control;
 pub mod scenario_patch;
 pub mod service;
+pub mod storage;
 pub mod store;
 pub mod telemetry;
 pub mod trace_codec;

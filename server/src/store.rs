@@ -17,7 +17,12 @@ use sqlx::{QueryBuilder, Row, Sqlite};
 
 use crate::clock::now_ms;
 pub use crate::domain::{RunOutcome, RunStatus};
+use crate::storage::StorageHealth;
 use crate::trace_codec::EncodedTrace;
+
+mod edits;
+mod probe;
+pub use edits::{DeletedRun, Patch};
 
 pub type DbResult<T> = Result<T, sqlx::Error>;
 
@@ -28,6 +33,7 @@ pub struct Store {
     writer: SqlitePool,
     reader: SqlitePool,
     checkpointer: SqlitePool,
+    health: std::sync::Arc<StorageHealth>,
 }
 
 /// A stored run.
@@ -310,6 +316,7 @@ impl Store {
             writer,
             reader,
             checkpointer,
+            health: std::sync::Arc::new(StorageHealth::new(path)),
         })
     }
 

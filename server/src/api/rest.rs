@@ -79,12 +79,13 @@ pub fn router(service: Service) -> Router {
     paths(
         submit_run, list_runs, get_run, cancel_run, run_events, run_metrics, run_trace, run_series, submit_experiment,
         list_experiments, get_experiment, experiment_table, compare, healthz, readyz, prometheus,
-        super::figures::run_figure, super::figures::experiment_figure, super::figures::compare_figure
+        super::figures::run_figure, super::figures::experiment_figure, super::figures::compare_figure,
+        super::edits::delete_run, super::edits::edit_run, super::edits::delete_experiment, super::edits::edit_experiment
     ),
     modifiers(&CommonResponses),
     components(schemas(
         SseRunEvent, RunRequest, ExperimentRequest, Submitted, SubmittedExperiment, RunView, ExperimentView, MetricsView,
-        RunEvent, Problem, TableJson, TraceJson, SeriesView, RunSummary, Page<RunSummary>, Page<ExperimentView>
+        RunEvent, Problem, crate::service::Deleted, crate::service::EditRequest, TableJson, TraceJson, SeriesView, RunSummary, Page<RunSummary>, Page<ExperimentView>
     ))
 )]
 pub struct ApiDoc;
@@ -129,6 +130,10 @@ impl utoipa::Modify for CommonResponses {
             (
                 "503",
                 "The server is shutting down, or (trace reads) every read permit is taken; see Retry-After",
+            ),
+            (
+                "503",
+                "The server is shutting down, or its storage fails (a full disk); see Retry-After",
             ),
         ];
         for item in openapi.paths.paths.values_mut() {
@@ -192,7 +197,7 @@ impl FromRequest<Service> for JsonBody {
 }
 
 /// Deserialises a JSON value into `T`; a mismatch names the JSON path.
-fn from_value<T: DeserializeOwned>(value: serde_json::Value) -> Result<T, ServiceError> {
+pub(super) fn from_value<T: DeserializeOwned>(value: serde_json::Value) -> Result<T, ServiceError> {
     serde_path_to_error::deserialize(value).map_err(|error| {
         let path = error.path().to_string();
         ServiceError::invalid(
@@ -828,7 +833,8 @@ async fn healthz() -> &'static str {
     "ok\n"
 }
 
-/// Readiness: the database answers and the server is not shutting down.
+/// Readiness: the database answers and takes a write, its file is the one opened, the disk has
+/// room, no storage fault was seen in the last seconds, and the server is not shutting down.
 #[utoipa::path(get, path = "/readyz", responses((status = 200, description = "ready", content_type = "text/plain", body = String), (status = 503, body = Problem, content_type = "application/problem+json")))]
 async fn readyz(State(service): State<Service>) -> ApiResult<&'static str> {
     service.ready().await?;

@@ -27,7 +27,7 @@ impl Service {
         &self,
         request: ExperimentRequest,
     ) -> Result<SubmittedExperiment, ServiceError> {
-        self.check_accepting()?;
+        self.check_writable()?;
         let config = &self.inner.config;
         let name = request.name.clone().unwrap_or_default();
         request::validate_name(&name, "name")?;

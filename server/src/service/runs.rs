@@ -62,7 +62,7 @@ impl Service {
     /// Queues one run; durable before it returns. The scenario is resolved and checked on a
     /// blocking thread.
     pub async fn submit_run(&self, request: RunRequest) -> Result<Submitted, ServiceError> {
-        self.check_accepting()?;
+        self.check_writable()?;
         let config = &self.inner.config;
         let max_points = config.max_trace_points;
         let (request, resolved) = limits::blocking(move || {
@@ -160,7 +160,9 @@ impl Service {
             duration_s: run.duration_s,
             outcome_time_s: run.outcome_time_s,
             wall_time_s: run.wall_time_s,
-            error: run.error,
+            error: run
+                .error
+                .or_else(|| self.inner.running.storage_error(&run.id)),
             created_at: rfc3339(run.created_ms),
             started_at: run.started_ms.map(rfc3339),
             finished_at: run.finished_ms.map(rfc3339),

@@ -3,7 +3,9 @@
 mod auth;
 mod connections;
 mod durability;
+mod edits;
 mod experiments;
+mod faults;
 mod figures;
 mod grpc;
 mod health;
