@@ -114,8 +114,8 @@ pub struct Config {
     #[arg(long, env = "ROVLAB_MAX_CONNECTIONS", default_value_t = 1024)]
     pub max_connections: usize,
 
-    /// Most open `GET /v1/runs/{id}/events` streams; beyond it the route answers 503 with
-    /// Retry-After.
+    /// Most open run event streams, `GET /v1/runs/{id}/events` and gRPC `WatchRun` together;
+    /// beyond it the route answers 503 with Retry-After, the RPC RESOURCE_EXHAUSTED.
     #[arg(long, env = "ROVLAB_MAX_EVENT_STREAMS", default_value_t = 256)]
     pub max_event_streams: usize,
 
@@ -126,6 +126,15 @@ pub struct Config {
         default_value_t = 10.0
     )]
     pub header_read_timeout_seconds: f64,
+
+    /// Time a client has to send a whole request body, from its headers on (s); a body still
+    /// arriving then fails its request. Response streams are not limited by it.
+    #[arg(
+        long,
+        env = "ROVLAB_REQUEST_BODY_TIMEOUT_SECONDS",
+        default_value_t = 60.0
+    )]
+    pub request_body_timeout_seconds: f64,
 
     /// A connection that carries no request for this long is closed (s); a request lasts until
     /// its response body ends.
@@ -254,8 +263,13 @@ impl Config {
 
     /// Every duration setting with its flag and accepted range (s). The bounds keep each one a
     /// valid `Duration` (and a lease's third a valid timer period) with room to spare.
-    fn durations(&self) -> [(&'static str, f64, DurationRange); 8] {
+    fn durations(&self) -> [(&'static str, f64, DurationRange); 9] {
         [
+            (
+                "request-body-timeout-seconds",
+                self.request_body_timeout_seconds,
+                CONNECTION_TIMEOUT_RANGE,
+            ),
             (
                 "header-read-timeout-seconds",
                 self.header_read_timeout_seconds,
@@ -326,6 +340,10 @@ impl Config {
         Duration::from_secs_f64(self.header_read_timeout_seconds)
     }
 
+    pub fn request_body_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.request_body_timeout_seconds)
+    }
+
     pub fn idle_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.idle_timeout_seconds)
     }
@@ -347,6 +365,7 @@ mod tests {
     fn every_duration_out_of_range_is_refused_naming_its_flag() {
         let flags = [
             "--header-read-timeout-seconds",
+            "--request-body-timeout-seconds",
             "--idle-timeout-seconds",
             "--http2-keepalive-interval-seconds",
             "--http2-keepalive-timeout-seconds",

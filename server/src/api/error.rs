@@ -48,7 +48,9 @@ impl ApiError {
             }
             ServiceError::Unauthenticated { .. } => StatusCode::UNAUTHORIZED,
             ServiceError::Forbidden { .. } => StatusCode::FORBIDDEN,
-            ServiceError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+            ServiceError::Unavailable | ServiceError::TooManyStreams { .. } => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
             ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -65,6 +67,7 @@ impl ApiError {
             ServiceError::RateLimited { .. } => "rate-limited",
             ServiceError::Unauthenticated { .. } => "unauthenticated",
             ServiceError::Forbidden { .. } => "forbidden",
+            ServiceError::TooManyStreams { .. } => "too-many-event-streams",
             ServiceError::Unavailable => "shutting-down",
             ServiceError::Internal(_) => "internal",
         };
@@ -121,9 +124,9 @@ pub fn to_status(error: ServiceError) -> tonic::Status {
         | ServiceError::TooLarge { .. } => Code::InvalidArgument,
         ServiceError::NotFound { .. } => Code::NotFound,
         ServiceError::Conflict { .. } => Code::FailedPrecondition,
-        ServiceError::QueueFull { .. } | ServiceError::RateLimited { .. } => {
-            Code::ResourceExhausted
-        }
+        ServiceError::QueueFull { .. }
+        | ServiceError::RateLimited { .. }
+        | ServiceError::TooManyStreams { .. } => Code::ResourceExhausted,
         ServiceError::Unauthenticated { .. } => Code::Unauthenticated,
         ServiceError::Forbidden { .. } => Code::PermissionDenied,
         ServiceError::Unavailable => Code::Unavailable,

@@ -1,7 +1,6 @@
 //! REST under `/v1` (axum): thin handlers over [`Service`], problem+json errors, OpenAPI by utoipa.
 
 use std::convert::Infallible;
-use std::sync::Arc;
 use std::time::Duration;
 
 use axum::body::Bytes;
@@ -11,11 +10,10 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use axum::{Extension, Json, Router};
+use axum::{Json, Router};
 use futures::{Stream, StreamExt};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
-use tokio::sync::Semaphore;
 use tower_http::timeout::TimeoutLayer;
 use utoipa::OpenApi;
 
@@ -56,11 +54,8 @@ pub fn router(service: Service) -> Router {
             StatusCode::REQUEST_TIMEOUT,
             Duration::from_secs(60),
         ));
-    let streams = Router::new()
-        .route("/v1/runs/{id}/events", get(run_events))
-        .layer(Extension(EventStreams(Arc::new(Semaphore::new(
-            service.config().max_event_streams,
-        )))));
+    // Event streams are long: no request timeout (their slots are capped in `watch_run`).
+    let streams = Router::new().route("/v1/runs/{id}/events", get(run_events));
     calls
         .merge(streams)
         .fallback(not_found)
@@ -392,30 +387,6 @@ async fn cancel_run(
     Ok(Json(service.cancel_run(&id).await?))
 }
 
-/// The open event streams' slots (`--max-event-streams`).
-#[derive(Clone)]
-struct EventStreams(Arc<Semaphore>);
-
-/// 503 with Retry-After: every event stream slot is taken.
-fn too_many_event_streams(limit: usize) -> Response {
-    let problem = Problem {
-        kind: "/problems/too-many-event-streams".into(),
-        title: "Service Unavailable".into(),
-        status: 503,
-        detail: format!("{limit} event streams are open, the most this server serves; retry later"),
-        field: None,
-        rule: None,
-    };
-    let mut response = (StatusCode::SERVICE_UNAVAILABLE, Json(problem)).into_response();
-    let headers = response.headers_mut();
-    headers.insert(
-        header::CONTENT_TYPE,
-        HeaderValue::from_static("application/problem+json"),
-    );
-    headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
-    response
-}
-
 /// Server-sent events of a run until it ends: `status` events when the status changes (the first
 /// event is one), `progress` events in between; each carries a RunEvent as JSON.
 #[utoipa::path(
@@ -424,20 +395,11 @@ fn too_many_event_streams(limit: usize) -> Response {
 )]
 async fn run_events(
     State(service): State<Service>,
-    Extension(EventStreams(slots)): Extension<EventStreams>,
     Path(id): Path<String>,
-) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, Response> {
-    let slot = slots
-        .try_acquire_owned()
-        .map_err(|_| too_many_event_streams(service.config().max_event_streams))?;
-    let events = service
-        .watch_run(&id)
-        .await
-        .map_err(|error| ApiError(error).into_response())?;
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    let events = service.watch_run(&id).await?;
     let mut last_status: Option<RunStatus> = None;
     let stream = events.map(move |event| {
-        // The stream holds its slot until it ends.
-        let _slot = &slot;
         let kind = if last_status == Some(event.status) {
             "progress"
         } else {

@@ -7,6 +7,9 @@
 //!   new connections wait in the kernel's backlog until a slot frees (probes queue, nothing
 //!   starves for file descriptors);
 //! - an HTTP/1 request's headers must arrive within `header_read_timeout`;
+//! - a request's body must have arrived `request_body_timeout` after its headers, or reading it
+//!   fails (the handler answers or gives up; a trickled gRPC body gets an error status, a
+//!   trickled HTTP/1 body loses its connection); response bodies are not limited, so streams stay;
 //! - a connection that carries no request for `idle_timeout` is closed (an idle TCP connection,
 //!   an idle keep-alive connection, an idle HTTP/2 connection however it answers pings); a
 //!   request is carried until its response body ends, so long streams stay;
@@ -15,6 +18,7 @@
 //! - accept errors (`EMFILE` and the like) are retried with a backoff instead of a busy loop.
 
 use std::convert::Infallible;
+use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -24,13 +28,13 @@ use std::time::Duration;
 use axum::Router;
 use axum::body::{Body, Bytes};
 use axum::extract::ConnectInfo;
-use hyper::body::{Body as HttpBody, Frame, SizeHint};
+use hyper::body::{Body as HttpBody, Frame, Incoming, SizeHint};
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
 use hyper_util::server::graceful::GracefulShutdown;
 use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, watch};
-use tokio::time::Instant;
+use tokio::time::{Instant, Sleep};
 use tower::ServiceExt;
 use tracing::{debug, warn};
 
@@ -41,6 +45,7 @@ use crate::config::Config;
 pub struct ConnectionLimits {
     pub max_connections: usize,
     pub header_read_timeout: Duration,
+    pub request_body_timeout: Duration,
     pub idle_timeout: Duration,
     pub http2_keepalive_interval: Duration,
     pub http2_keepalive_timeout: Duration,
@@ -51,6 +56,7 @@ impl ConnectionLimits {
         ConnectionLimits {
             max_connections: config.max_connections,
             header_read_timeout: config.header_read_timeout(),
+            request_body_timeout: config.request_body_timeout(),
             idle_timeout: config.idle_timeout(),
             http2_keepalive_interval: config.http2_keepalive_interval(),
             http2_keepalive_timeout: config.http2_keepalive_timeout(),
@@ -101,10 +107,12 @@ pub async fn serve(
         let service = hyper::service::service_fn({
             let router = router.clone();
             let activity = activity.clone();
+            let body_timeout = limits.request_body_timeout;
             move |mut request: hyper::Request<hyper::body::Incoming>| {
                 let in_flight = activity.begin();
                 request.extensions_mut().insert(ConnectInfo(peer));
-                let response = router.clone().oneshot(request.map(Body::new));
+                let request = request.map(|body| Body::new(BodyDeadline::new(body, body_timeout)));
+                let response = router.clone().oneshot(request);
                 async move {
                     let response = response.await?;
                     Ok::<_, Infallible>(response.map(|body| {
@@ -224,6 +232,55 @@ impl HttpBody for Tracked {
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<Frame<Bytes>, axum::Error>>> {
         Pin::new(&mut self.body).poll_frame(cx)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.body.size_hint()
+    }
+}
+
+/// A request body that fails once it has not ended `timeout` after its request began, so a
+/// client trickling a body (a byte a second) cannot hold a request, and its slot, for ever.
+struct BodyDeadline {
+    body: Incoming,
+    timeout: Duration,
+    deadline: Pin<Box<Sleep>>,
+}
+
+impl BodyDeadline {
+    fn new(body: Incoming, timeout: Duration) -> Self {
+        BodyDeadline {
+            body,
+            timeout,
+            deadline: Box::pin(tokio::time::sleep(timeout)),
+        }
+    }
+}
+
+/// Why a request body was cut.
+#[derive(Debug, thiserror::Error)]
+#[error("the request body did not arrive within {0:?}")]
+struct BodyTimedOut(Duration);
+
+impl HttpBody for BodyDeadline {
+    type Data = Bytes;
+    type Error = Box<dyn std::error::Error + Send + Sync>;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Bytes>, Self::Error>>> {
+        if let Poll::Ready(frame) = Pin::new(&mut self.body).poll_frame(cx) {
+            return Poll::Ready(frame.map(|frame| frame.map_err(Into::into)));
+        }
+        match self.deadline.as_mut().poll(cx) {
+            Poll::Ready(()) => Poll::Ready(Some(Err(BodyTimedOut(self.timeout).into()))),
+            Poll::Pending => Poll::Pending,
+        }
     }
 
     fn is_end_stream(&self) -> bool {

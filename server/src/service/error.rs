@@ -30,6 +30,10 @@ pub enum ServiceError {
     /// The client is over its request rate. REST 429 with Retry-After, gRPC RESOURCE_EXHAUSTED.
     #[error("too many requests from this client; retry in {retry_after_s} s")]
     RateLimited { retry_after_s: u64 },
+    /// Every watch stream slot (`--max-event-streams`, SSE and gRPC WatchRun together) is taken.
+    /// REST 503 with Retry-After, gRPC RESOURCE_EXHAUSTED.
+    #[error("{limit} event streams are open, the most this server serves; retry later")]
+    TooManyStreams { limit: usize },
     /// Shutting down. REST 503, gRPC UNAVAILABLE.
     #[error("the server is shutting down")]
     Unavailable,
@@ -85,6 +89,7 @@ impl ServiceError {
         match self {
             ServiceError::QueueFull { retry_after_s, .. }
             | ServiceError::RateLimited { retry_after_s } => Some(*retry_after_s),
+            ServiceError::TooManyStreams { .. } => Some(1),
             _ => None,
         }
     }

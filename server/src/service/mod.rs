@@ -15,7 +15,7 @@ pub mod views;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use tokio::sync::{Notify, watch};
+use tokio::sync::{Notify, Semaphore, watch};
 
 pub use error::ServiceError;
 pub use events::{EventBus, RunEvent};
@@ -64,6 +64,8 @@ struct Inner {
     closing: watch::Sender<bool>,
     telemetry: Arc<Telemetry>,
     code_version: String,
+    /// Slots of open watch streams (SSE and gRPC WatchRun share `--max-event-streams`).
+    watch_slots: Arc<Semaphore>,
 }
 
 fn page_token(seq: i64) -> String {
@@ -103,6 +105,7 @@ fn not_empty(value: Option<String>) -> Option<String> {
 
 impl Service {
     pub fn new(store: Store, config: Config) -> Self {
+        let watch_slots = Arc::new(Semaphore::new(config.max_event_streams));
         Service {
             inner: Arc::new(Inner {
                 store,
@@ -114,6 +117,7 @@ impl Service {
                 closing: watch::channel(false).0,
                 telemetry: Arc::default(),
                 code_version: code_version(),
+                watch_slots,
             }),
         }
     }

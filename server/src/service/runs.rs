@@ -216,14 +216,25 @@ impl Service {
     }
 
     /// Events of a run until it ends: its current state first, then progress and status changes;
-    /// the last event has a terminal status.
+    /// the last event has a terminal status. Each stream holds one of `--max-event-streams`
+    /// slots until it ends (SSE and gRPC alike); with none free it is refused.
     pub async fn watch_run(&self, id: &str) -> Result<ReceiverStream<RunEvent>, ServiceError> {
+        let slot = self
+            .inner
+            .watch_slots
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| ServiceError::TooManyStreams {
+                limit: self.inner.config.max_event_streams,
+            })?;
         let mut events = self.inner.events.subscribe();
         let run = self.record(id).await?;
         let (sender, receiver) = mpsc::channel(32);
         let service = self.clone();
         let mut closing = self.inner.closing.subscribe();
         tokio::spawn(async move {
+            // Freed when the client goes away or the run ends.
+            let _slot = slot;
             let mut last = RunEvent::from_record(&run, service.live_progress(&run));
             if sender.send(last.clone()).await.is_err() || last.is_terminal() {
                 return;
