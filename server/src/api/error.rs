@@ -49,9 +49,9 @@ impl ApiError {
             ServiceError::Busy { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Unauthenticated { .. } => StatusCode::UNAUTHORIZED,
             ServiceError::Forbidden { .. } => StatusCode::FORBIDDEN,
-            ServiceError::Unavailable | ServiceError::StorageUnavailable { .. } => {
-                StatusCode::SERVICE_UNAVAILABLE
-            }
+            ServiceError::Unavailable
+            | ServiceError::StorageUnavailable { .. }
+            | ServiceError::TooManyStreams { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -70,6 +70,7 @@ impl ApiError {
             ServiceError::RateLimited { .. } => "rate-limited",
             ServiceError::Unauthenticated { .. } => "unauthenticated",
             ServiceError::Forbidden { .. } => "forbidden",
+            ServiceError::TooManyStreams { .. } => "too-many-event-streams",
             ServiceError::Unavailable => "shutting-down",
             ServiceError::StorageUnavailable { .. } => "storage-unavailable",
             ServiceError::Internal(_) => "internal",
@@ -129,7 +130,8 @@ pub fn to_status(error: ServiceError) -> tonic::Status {
         ServiceError::Conflict { .. } => Code::FailedPrecondition,
         ServiceError::QueueFull { .. }
         | ServiceError::ClientQuota { .. }
-        | ServiceError::RateLimited { .. } => Code::ResourceExhausted,
+        | ServiceError::RateLimited { .. }
+        | ServiceError::TooManyStreams { .. } => Code::ResourceExhausted,
         ServiceError::Busy { .. } => Code::Unavailable,
         ServiceError::Unauthenticated { .. } => Code::Unauthenticated,
         ServiceError::Forbidden { .. } => Code::PermissionDenied,

@@ -43,6 +43,10 @@ pub enum ServiceError {
     /// Too many heavy reads (traces) at once. REST 503 with Retry-After, gRPC UNAVAILABLE.
     #[error("too many trace reads at once; retry in {retry_after_s} s")]
     Busy { retry_after_s: u64 },
+    /// Every watch stream slot (`--max-event-streams`, SSE and gRPC WatchRun together) is taken.
+    /// REST 503 with Retry-After, gRPC RESOURCE_EXHAUSTED.
+    #[error("{limit} event streams are open, the most this server serves; retry later")]
+    TooManyStreams { limit: usize },
     /// Shutting down. REST 503, gRPC UNAVAILABLE.
     #[error("the server is shutting down")]
     Unavailable,
@@ -105,6 +109,7 @@ impl ServiceError {
             | ServiceError::Busy { retry_after_s }
             | ServiceError::RateLimited { retry_after_s }
             | ServiceError::StorageUnavailable { retry_after_s, .. } => Some(*retry_after_s),
+            ServiceError::TooManyStreams { .. } => Some(1),
             _ => None,
         }
     }

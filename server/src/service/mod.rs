@@ -19,7 +19,7 @@ pub mod views;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use tokio::sync::{Notify, watch};
+use tokio::sync::{Notify, Semaphore, watch};
 
 pub use edits::{Deleted, EditRequest};
 pub use error::ServiceError;
@@ -72,6 +72,8 @@ struct Inner {
     code_version: String,
     /// Permits of concurrent trace reads (`--max-concurrent-trace-reads`).
     trace_reads: Arc<tokio::sync::Semaphore>,
+    /// Slots of open watch streams (SSE and gRPC WatchRun share `--max-event-streams`).
+    watch_slots: Arc<Semaphore>,
 }
 
 fn page_token(seq: i64) -> String {
@@ -111,6 +113,7 @@ fn not_empty(value: Option<String>) -> Option<String> {
 
 impl Service {
     pub fn new(store: Store, config: Config) -> Self {
+        let watch_slots = Arc::new(Semaphore::new(config.max_event_streams));
         Service {
             inner: Arc::new(Inner {
                 store,
@@ -124,6 +127,7 @@ impl Service {
                 trace_reads: Arc::new(tokio::sync::Semaphore::new(
                     config.max_concurrent_trace_reads.max(1),
                 )),
+                watch_slots,
                 config,
             }),
         }
