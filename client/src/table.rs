@@ -5,14 +5,15 @@ use crate::pb;
 /// Output formats of a comparison table.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum TableFormat {
-    /// A Markdown table, one column per run, rows labelled with their units.
+    /// A Markdown table, one column per run, rows labelled with their units; a note under it
+    /// while some runs have not finished.
     #[default]
     Md,
     /// `metric,<column>,...` with a header row, metrics by their key (`rmse_x`), values in SI or
     /// paper units at full precision; missing values are empty cells.
     Csv,
-    /// `{"columns": [...], "run_ids": [...], "rows": [{"metric": ..., "values": [...]}]}`,
-    /// missing values `null`.
+    /// `{"status": "complete", "columns": [...], "run_ids": [...], "unfinished_run_ids": [],
+    /// "rows": [{"metric": ..., "values": [...]}]}`, missing values `null`.
     Json,
 }
 
@@ -73,6 +74,13 @@ fn markdown(table: &pb::ComparisonTable) -> String {
         }
         out.push('\n');
     }
+    if table.status == "incomplete" {
+        out.push_str(&format!(
+            "\n_Incomplete: {} of {} runs have not finished; their columns are empty._\n",
+            table.unfinished_run_ids.len(),
+            table.run_ids.len()
+        ));
+    }
     out
 }
 
@@ -110,8 +118,10 @@ fn json(table: &pb::ComparisonTable) -> serde_json::Value {
             .map_or(serde_json::Value::Null, serde_json::Value::Number)
     };
     serde_json::json!({
+        "status": table.status,
         "columns": table.columns,
         "run_ids": table.run_ids,
+        "unfinished_run_ids": table.unfinished_run_ids,
         "units": table.units,
         "rows": table.rows.iter().map(|row| serde_json::json!({
             "metric": row.metric,
@@ -191,5 +201,26 @@ mod tests {
         assert_eq!(value["columns"][1], "MF-HOSMC");
         assert_eq!(value["rows"][0]["metric"], "rmse_x");
         assert!(value["rows"][1]["values"][0].is_null());
+    }
+
+    #[test]
+    fn a_table_of_unfinished_runs_says_so_in_markdown_and_json() {
+        let mut table = two_runs();
+        table.status = "incomplete".into();
+        table.unfinished_run_ids = vec!["b".into()];
+        let text = format_table(&table, TableFormat::Md);
+        assert!(
+            text.ends_with(
+                "\n_Incomplete: 1 of 2 runs have not finished; their columns are empty._\n"
+            ),
+            "{text}"
+        );
+        let value: serde_json::Value =
+            serde_json::from_str(&format_table(&table, TableFormat::Json)).unwrap();
+        assert_eq!(value["status"], "incomplete");
+        assert_eq!(value["unfinished_run_ids"][0], "b");
+        table.status = "complete".into();
+        table.unfinished_run_ids.clear();
+        assert!(!format_table(&table, TableFormat::Md).contains("Incomplete"));
     }
 }

@@ -140,7 +140,8 @@ fn experiment_pb(experiment: ExperimentView) -> pb::Experiment {
 
 fn table_pb(comparison: Comparison) -> pb::ComparisonTable {
     pb::ComparisonTable {
-        markdown: comparison.table.to_markdown(),
+        markdown: comparison.markdown(),
+        status: comparison.status().into(),
         csv: comparison.table.to_csv(),
         units: if comparison.units == Units::Paper {
             "paper"
@@ -150,6 +151,7 @@ fn table_pb(comparison: Comparison) -> pb::ComparisonTable {
         .into(),
         columns: comparison.table.columns,
         run_ids: comparison.run_ids,
+        unfinished_run_ids: comparison.unfinished_run_ids,
         rows: comparison
             .table
             .rows

@@ -679,20 +679,24 @@ struct TableRowJson {
 /// Table 1 for a set of runs: one column per run, labelled with the controller, Table 1's rows first.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 struct TableJson {
+    /// `complete` when every compared run has ended; `incomplete` while some are queued or
+    /// running (their columns are empty, listed in `unfinished_run_ids`).
+    #[schema(example = "complete")]
+    status: String,
     units: String,
     columns: Vec<String>,
     run_ids: Vec<String>,
+    /// The compared runs that have not ended yet.
+    unfinished_run_ids: Vec<String>,
     rows: Vec<TableRowJson>,
 }
 
 fn table_response(comparison: Comparison, format: Format) -> Response {
     match format {
         Format::Csv => text_response("text/csv; charset=utf-8", comparison.table.to_csv()),
-        Format::Markdown => text_response(
-            "text/markdown; charset=utf-8",
-            comparison.table.to_markdown(),
-        ),
+        Format::Markdown => text_response("text/markdown; charset=utf-8", comparison.markdown()),
         Format::Json => Json(TableJson {
+            status: comparison.status().into(),
             units: if comparison.units == Units::Paper {
                 "paper"
             } else {
@@ -701,6 +705,7 @@ fn table_response(comparison: Comparison, format: Format) -> Response {
             .into(),
             columns: comparison.table.columns,
             run_ids: comparison.run_ids,
+            unfinished_run_ids: comparison.unfinished_run_ids,
             rows: comparison
                 .table
                 .rows

@@ -1,7 +1,7 @@
 //! Experiments (batches of runs submitted together) and comparison tables over runs.
 
 use rovlab_sim::experiment::metrics::Metrics;
-use rovlab_sim::experiment::table::{Units, comparison_table};
+use rovlab_sim::experiment::table::{Units, column_heading, comparison_table};
 
 use super::views::{Comparison, ExperimentRunView, ExperimentView, Page, SubmittedExperiment};
 use super::{
@@ -10,7 +10,7 @@ use super::{
 };
 use crate::clock::{new_id, rfc3339};
 use crate::domain::RunStatus;
-use crate::store::{ExperimentRecord, InsertOutcome, NewExperiment, NewRun};
+use crate::store::{ExperimentRecord, InsertOutcome, NewExperiment, NewRun, RunRecord};
 
 #[derive(Debug, Clone, Default)]
 pub struct ComparisonRequest {
@@ -143,8 +143,9 @@ impl Service {
         })
     }
 
-    /// Table 1 for an experiment (its runs in order, labelled by their column label) or for any
-    /// runs (labelled by controller). Runs without metrics yet have empty columns.
+    /// Table 1 for an experiment (its runs in order, headed by their column label) or for any
+    /// runs (headed by run name), each heading with the controller ([`column_heading`]). Runs
+    /// without metrics yet have empty columns, and the comparison lists them as unfinished.
     pub async fn comparison(&self, request: ComparisonRequest) -> Result<Comparison, ServiceError> {
         let units = match request.units.as_deref() {
             None => Units::Si,
@@ -152,7 +153,7 @@ impl Service {
                 .ok_or_else(|| ServiceError::invalid("units", "must be si or paper"))?,
         };
         let experiment_id = not_empty(request.experiment_id);
-        let columns: Vec<(String, String)> = match (experiment_id, request.run_ids.is_empty()) {
+        let runs: Vec<RunRecord> = match (experiment_id, request.run_ids.is_empty()) {
             (Some(_), false) => {
                 return Err(ServiceError::invalid(
                     "runs",
@@ -162,13 +163,7 @@ impl Service {
             (None, true) => return Err(ServiceError::invalid("runs", "give at least one run id")),
             (Some(id), true) => {
                 self.experiment_record(&id).await?;
-                self.inner
-                    .store
-                    .runs_of_experiment(&id)
-                    .await?
-                    .into_iter()
-                    .map(|run| (run.id, run.label))
-                    .collect()
+                self.inner.store.runs_of_experiment(&id).await?
             }
             (None, false) => {
                 if request.run_ids.len() > MAX_COMPARED_RUNS {
@@ -177,16 +172,36 @@ impl Service {
                         format!("at most {MAX_COMPARED_RUNS} runs"),
                     ));
                 }
-                let mut columns = Vec::new();
+                let mut runs = Vec::new();
                 for (i, id) in request.run_ids.iter().enumerate() {
                     let run = self.inner.store.get_run(id).await?.ok_or_else(|| {
                         ServiceError::invalid(format!("runs[{i}]"), format!("no run has id {id:?}"))
                     })?;
-                    columns.push((run.id, run.controller));
+                    runs.push(run);
                 }
-                columns
+                runs
             }
         };
+        // An experiment's runs are told apart by their column label; other runs by their name
+        // (an experiment's run names repeat the experiment's name before the label).
+        let columns: Vec<(String, String)> = runs
+            .iter()
+            .map(|run| {
+                let name = if run.experiment_id.is_some() && request.run_ids.is_empty() {
+                    &run.label
+                } else if run.name.is_empty() {
+                    &run.label
+                } else {
+                    &run.name
+                };
+                (run.id.clone(), column_heading(name, &run.controller))
+            })
+            .collect();
+        let unfinished_run_ids = runs
+            .iter()
+            .filter(|run| !run.status.is_terminal())
+            .map(|run| run.id.clone())
+            .collect();
         let mut metrics = Vec::with_capacity(columns.len());
         for (id, _) in &columns {
             let rows = self.inner.store.metrics(id).await?;
@@ -209,6 +224,7 @@ impl Service {
         let table = comparison_table(&labelled, units);
         Ok(Comparison {
             run_ids: columns.into_iter().map(|(id, _)| id).collect(),
+            unfinished_run_ids,
             units,
             table,
         })

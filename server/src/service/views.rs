@@ -144,6 +144,32 @@ pub struct SeriesData {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Comparison {
     pub run_ids: Vec<String>,
+    /// The compared runs that have not ended yet (queued or running): their columns are empty.
+    pub unfinished_run_ids: Vec<String>,
     pub units: Units,
     pub table: ComparisonTable,
+}
+
+impl Comparison {
+    /// `complete` when every compared run has ended, else `incomplete`.
+    pub fn status(&self) -> &'static str {
+        if self.unfinished_run_ids.is_empty() {
+            "complete"
+        } else {
+            "incomplete"
+        }
+    }
+
+    /// The table as Markdown, with a note under it while runs have not ended.
+    pub fn markdown(&self) -> String {
+        let mut text = self.table.to_markdown();
+        if !self.unfinished_run_ids.is_empty() {
+            text.push_str(&format!(
+                "\n_Incomplete: {} of {} runs have not finished; their columns are empty._\n",
+                self.unfinished_run_ids.len(),
+                self.run_ids.len()
+            ));
+        }
+        text
+    }
 }

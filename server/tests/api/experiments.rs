@@ -135,7 +135,12 @@ async fn the_paper_experiment_runs_end_to_end_and_yields_table_1() {
     let compared = app
         .get_json(&format!("/v1/compare?runs={},{}", ids[4], ids[0]))
         .await;
-    assert_eq!(compared["columns"], json!(["AMPC", "PID"]));
+    // Any runs are headed by their name (the experiment's name and the column label).
+    assert_eq!(
+        compared["columns"],
+        json!(["table 1: AMPC", "table 1: PID"])
+    );
+    assert_eq!(compared["status"], "complete");
     assert_eq!(
         compared["rows"][1]["values"][1],
         table["rows"][1]["values"][0]
@@ -207,6 +212,18 @@ async fn an_experiment_of_overrides_and_a_sweep_make_one_run_each() {
         .await
     };
     assert_eq!(table["columns"].as_array().unwrap().len(), 6);
+    assert_eq!(
+        table["columns"][5], "/controller/kp/0=400 /controller/kd/0=20 (PID)",
+        "a sweep's columns are headed by their label and controller"
+    );
+    let compared = app
+        .get_json(&format!(
+            "/v1/compare?runs={},{}",
+            experiment["runs"][0]["id"].as_str().unwrap(),
+            experiment["runs"][1]["id"].as_str().unwrap()
+        ))
+        .await;
+    assert_eq!(compared["columns"], json!(["soft (PID)", "stiff (PID)"]));
 
     let bad = app
         .post_json("/v1/experiments", &json!({"preset": "paper", "controller": "pid", "runs": [{"overrides": {"simulation": {"step_s": -1}}}]}))
@@ -227,5 +244,55 @@ async fn a_missing_experiment_is_a_404() {
         app.get("/v1/experiments/exp_nope/table").await.status(),
         404
     );
+    app.stop().await;
+}
+
+/// A table read before every run has ended says so: a status in JSON, a note under Markdown.
+#[tokio::test]
+async fn the_table_of_an_unfinished_experiment_says_it_is_incomplete() {
+    let app = crate::helpers::spawn_app_with(|config| config.workers = 1).await;
+    let slow = crate::helpers::slow_run();
+    let response = app
+        .post_json(
+            "/v1/experiments",
+            &json!({
+                "preset": "paper", "controller": "pid",
+                "runs": [
+                    {"label": "first", "overrides": slow["overrides"]},
+                    {"label": "second", "overrides": slow["overrides"]}
+                ]
+            }),
+        )
+        .await;
+    assert_eq!(response.status(), 202);
+    let submitted: Value = response.json().await.unwrap();
+    let id = submitted["id"].as_str().unwrap();
+    // One worker and two runs of about two seconds each: the second is still queued.
+    let table = app.get_json(&format!("/v1/experiments/{id}/table")).await;
+    assert_eq!(table["status"], "incomplete", "{table}");
+    let unfinished = table["unfinished_run_ids"].as_array().unwrap();
+    assert!(unfinished.contains(&submitted["run_ids"][1]), "{table}");
+    let markdown = app
+        .get(&format!("/v1/experiments/{id}/table?format=md"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        markdown.contains("_Incomplete: ") && markdown.contains(" of 2 runs have not finished"),
+        "{markdown}"
+    );
+
+    wait_for_experiment(&app, id).await;
+    let table = app.get_json(&format!("/v1/experiments/{id}/table")).await;
+    assert_eq!(table["status"], "complete");
+    assert_eq!(table["unfinished_run_ids"], json!([]));
+    let markdown = app
+        .get(&format!("/v1/experiments/{id}/table?format=md"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(!markdown.contains("Incomplete"), "{markdown}");
     app.stop().await;
 }

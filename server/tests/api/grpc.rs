@@ -177,6 +177,8 @@ async fn every_rpc_answers_over_the_shared_port() {
     assert_eq!(table.rows[1].metric, "rmse_x");
     assert!(table.rows[1].values.iter().all(|v| v.is_finite()));
     assert!(table.markdown.contains("RMSE x"));
+    assert_eq!(table.status, "complete");
+    assert!(table.unfinished_run_ids.is_empty());
     let pair = grpc
         .get_comparison(pb::GetComparisonRequest {
             run_ids: vec![id.clone(), again.id.clone()],
@@ -185,7 +187,8 @@ async fn every_rpc_answers_over_the_shared_port() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(pair.columns, ["PID", "PID"]);
+    // Two unnamed PID runs: told apart, not `PID | PID`.
+    assert_eq!(pair.columns, ["PID", "PID #2"]);
 
     let blocker = grpc
         .submit_run(pb_submit_paper("pid"))
@@ -362,5 +365,44 @@ async fn grpc_can_also_listen_on_its_own_port() {
         id.as_str(),
         "the same service behind both ports"
     );
+    app.stop().await;
+}
+
+/// GetComparison of an experiment whose runs have not all ended says it is incomplete.
+#[tokio::test]
+async fn the_comparison_of_an_unfinished_experiment_is_incomplete() {
+    let app = spawn_app_with(|config| config.workers = 1).await;
+    let mut grpc = app.grpc().await;
+    let slow = crate::helpers::slow_run();
+    let runs = serde_json::json!([
+        {"label": "first", "overrides": slow["overrides"]},
+        {"label": "second", "overrides": slow["overrides"]}
+    ]);
+    let submitted = grpc
+        .submit_experiment(pb::SubmitExperimentRequest {
+            preset: "paper".into(),
+            controller: "pid".into(),
+            runs_json: runs.to_string(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let table = grpc
+        .get_comparison(pb::GetComparisonRequest {
+            experiment_id: submitted.id.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(table.status, "incomplete");
+    assert!(table.unfinished_run_ids.contains(&submitted.run_ids[1]));
+    assert!(
+        table.markdown.contains("_Incomplete: "),
+        "{}",
+        table.markdown
+    );
+    assert_eq!(table.columns, ["first (PID)", "second (PID)"]);
     app.stop().await;
 }

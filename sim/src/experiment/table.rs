@@ -88,9 +88,50 @@ const EXTRA_ROWS: [(&str, &str); 12] = [
     ("controller_seconds_mean", "controller time per call (s)"),
 ];
 
-/// The comparison of any set of runs, each `(label, metrics)`.
+/// The heading of a run's column: its name (or label) with its controller, `kp/2=250 (PID)`, so
+/// that two runs of one controller are told apart; the controller alone when the name says no
+/// more than that (`PID`), and the name alone when it already names the controller.
+pub fn column_heading(name: &str, controller: &str) -> String {
+    let name = name.trim();
+    let controller = controller.trim();
+    if name.is_empty() || name.eq_ignore_ascii_case(controller) {
+        controller.to_string()
+    } else if controller.is_empty() || name.contains(controller) {
+        name.to_string()
+    } else {
+        format!("{name} ({controller})")
+    }
+}
+
+/// The headings with every repeat numbered (`PID`, `PID #2`), so that no two columns read alike.
+pub fn distinct_headings(headings: Vec<String>) -> Vec<String> {
+    let mut seen: Vec<(String, usize)> = Vec::new();
+    headings
+        .into_iter()
+        .map(|heading| {
+            let repeats = match seen.iter_mut().find(|(other, _)| *other == heading) {
+                Some((_, count)) => {
+                    *count += 1;
+                    *count
+                }
+                None => {
+                    seen.push((heading.clone(), 1));
+                    1
+                }
+            };
+            if repeats == 1 {
+                heading
+            } else {
+                format!("{heading} #{repeats}")
+            }
+        })
+        .collect()
+}
+
+/// The comparison of any set of runs, each `(label, metrics)`; equal labels are numbered
+/// ([`distinct_headings`]).
 pub fn comparison_table(runs: &[(String, &Metrics)], units: Units) -> ComparisonTable {
-    let columns = runs.iter().map(|(label, _)| label.clone()).collect();
+    let columns = distinct_headings(runs.iter().map(|(label, _)| label.clone()).collect());
     let mut rows: Vec<TableRow> = table_one_rows()
         .into_iter()
         .map(|(metric, si_label, paper_label)| {
@@ -211,5 +252,26 @@ mod tests {
             md.contains("| max \\|e_x\\| (m) |"),
             "pipes in labels are escaped: {md}"
         );
+    }
+
+    #[test]
+    fn headings_name_the_run_with_its_controller() {
+        assert_eq!(column_heading("PID", "PID"), "PID");
+        assert_eq!(column_heading("", "MPC"), "MPC");
+        assert_eq!(column_heading("kp/2=250", "PID"), "kp/2=250 (PID)");
+        assert_eq!(column_heading("tuned PID", "PID"), "tuned PID");
+    }
+
+    #[test]
+    fn equal_headings_are_numbered_so_no_two_columns_read_alike() {
+        let a = Metrics::default();
+        let runs = vec![
+            ("PID".to_string(), &a),
+            ("MPC".to_string(), &a),
+            ("PID".to_string(), &a),
+        ];
+        let t = comparison_table(&runs, Units::Si);
+        assert_eq!(t.columns, vec!["PID", "MPC", "PID #2"]);
+        assert!(t.to_markdown().starts_with("| | PID | MPC | PID #2 |"));
     }
 }
