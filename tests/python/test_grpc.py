@@ -157,9 +157,56 @@ def test_the_paper_experiment_over_grpc(client):
     unstable_row = table.rows[len(TABLE_ONE_ROWS) - 1]
     assert [v == 1.0 for v in unstable_row.values] == [unstable[c] for c in PAPER_COLUMNS]
     assert table.markdown.startswith("| | PID | MF-HOSMC | MF-HOSMC-AW | MPC | AMPC |")
+    assert table.status == "complete" and not table.unfinished_run_ids
 
     paper = stub.GetComparison(pb.GetComparisonRequest(experiment_id=submitted.id, units="paper"))
     assert "(kN)" in paper.markdown
+
+
+def readme_example() -> str:
+    """The README's `table1.py`, the Python block that starts with that comment."""
+    readme = (REPO / "README.md").read_text()
+    start = readme.index("# table1.py")
+    return readme[start: readme.index("```", start)]
+
+
+def test_the_readme_example_prints_the_whole_table(stubs, server, tmp_path):
+    """table1.py waits for every run: its table is complete, every Table-1 cell a number."""
+    source = readme_example().replace("127.0.0.1:8080", server)
+    script = tmp_path / "table1.py"
+    script.write_text(source)
+    generated = Path(sys.modules["rovlab.v1.rovlab_pb2"].__file__).parents[2]
+    result = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=300,
+        env={**os.environ, "PYTHONPATH": str(generated)},
+    )
+    assert result.returncode == 0, result.stderr
+    table = result.stdout[result.stdout.index("| | PID |"):]
+    assert table.startswith("| | PID | MF-HOSMC | MF-HOSMC-AW | MPC | AMPC |"), table
+    table_one = table.splitlines()[2: 2 + len(TABLE_ONE_ROWS)]
+    assert len(table_one) == len(TABLE_ONE_ROWS)
+    for line in table_one:
+        assert "–" not in line, f"a dash in a Table-1 row: {line}"
+    assert "Incomplete" not in table
+
+
+def test_a_table_read_before_the_runs_end_says_it_is_incomplete(client):
+    pb, stub = client
+    slow = {"simulation": {"duration_s": 200.0, "step_s": 1e-4, "trace_decimation": 1000}}
+    runs = [{"label": f"slow {i}", "overrides": slow} for i in range(3)]
+    submitted = stub.SubmitExperiment(pb.SubmitExperimentRequest(
+        preset="paper", controller="pid", runs_json=json.dumps(runs)))
+    table = stub.GetComparison(pb.GetComparisonRequest(experiment_id=submitted.id))
+    assert table.status == "incomplete"
+    assert set(table.unfinished_run_ids) <= set(submitted.run_ids)
+    assert submitted.run_ids[2] in table.unfinished_run_ids
+    assert "_Incomplete: " in table.markdown
+    assert list(table.columns) == ["slow 0 (PID)", "slow 1 (PID)", "slow 2 (PID)"]
+    for run_id in submitted.run_ids:
+        try:
+            stub.CancelRun(pb.CancelRunRequest(id=run_id))
+        except grpc.RpcError as error:  # it ended in the meantime
+            assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
 
 
 def test_bad_input_is_invalid_argument_naming_the_field(client):
