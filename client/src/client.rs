@@ -442,13 +442,15 @@ impl Client {
         &self,
         of: FigureOf<'_>,
         figure: &str,
+        per_run: bool,
     ) -> Result<Option<String>, ClientError> {
         let (collection, id) = match of {
             FigureOf::Run(id) => ("runs", id),
             FigureOf::Experiment(id) => ("experiments", id),
         };
+        let query = if per_run { "?per_run=true" } else { "" };
         let url = format!(
-            "{}/v1/{collection}/{}/figures/{figure}.svg",
+            "{}/v1/{collection}/{}/figures/{figure}.svg{query}",
             self.server,
             encode_path_segment(id)
         );

@@ -348,6 +348,25 @@ fn plot_saves_an_svg_figure_of_a_run() {
             "{figure}"
         );
     }
+    for local in [false, true] {
+        let file = directory.path().join(format!("rate-{local}.svg"));
+        let mut arguments = vec![
+            "plot",
+            &id,
+            "--figure",
+            "thrust-rate",
+            "--per-run",
+            "-o",
+            file.to_str().unwrap(),
+        ];
+        if local {
+            arguments.push("--local");
+        }
+        succeeded(rovlab(&server, &arguments));
+        let svg = std::fs::read_to_string(&file).unwrap();
+        assert!(svg.contains("df_t,4/dt (N/s)"), "local {local}");
+        assert!(svg.contains("(a) thruster 1, PID"), "local {local}");
+    }
     let local = directory.path().join("local.svg");
     succeeded(rovlab(
         &server,

@@ -4,12 +4,14 @@
 //! system font is read.
 
 use plotters::coord::Shift;
+use plotters::coord::ranged1d::ValueFormatter;
+use plotters::coord::types::RangedCoordf64;
 use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::downsample::downsample_min_max;
-use crate::palette;
+use crate::palette::{self, RunStyle};
 use crate::panels::{LineKind, Panel};
 use crate::{FigureOptions, PlotError};
 
@@ -23,25 +25,30 @@ const RUN_STROKE_PX: u32 = 2;
 struct LegendEntry {
     label: String,
     colour: RGBColor,
-    dashed: bool,
+    /// (dash, gap) of a dashed sample; `None` for a solid one.
+    dash: Option<(u32, u32)>,
+    /// The sample's stroke width.
+    width: u32,
 }
 
 fn drawing_error(error: impl std::fmt::Display) -> PlotError {
     PlotError::Drawing(error.to_string())
 }
 
-/// Draws `panels` in a grid under a title and a legend of `colours` (one entry per run label).
+/// Draws `panels` in a grid of `columns` (by default 1 to 3, by their number) under a title and a
+/// legend of `colours` (one entry per run label).
 pub(crate) fn draw(
     title: &str,
     panels: &[Panel<'_>],
-    colours: &[(String, RGBColor)],
+    columns: Option<usize>,
+    colours: &[RunStyle],
     options: &FigureOptions,
 ) -> Result<String, PlotError> {
-    let columns = match panels.len() {
+    let columns = columns.unwrap_or(match panels.len() {
         0 | 1 => 1,
         2..=6 => 2,
         _ => 3,
-    };
+    });
     let rows = panels.len().div_ceil(columns).max(1);
 
     // Only the runs drawn in some panel: an experiment's PID run has no identified parameters.
@@ -57,10 +64,11 @@ pub(crate) fn draw(
         .iter()
         .enumerate()
         .filter(|(index, _)| drawn(*index))
-        .map(|(_, (label, colour))| LegendEntry {
-            label: label.clone(),
-            colour: *colour,
-            dashed: false,
+        .map(|(_, run)| LegendEntry {
+            label: run.label.clone(),
+            colour: run.colour,
+            dash: run.dash,
+            width: RUN_STROKE_PX,
         })
         .collect();
     let has_reference = panels.iter().any(|panel| {
@@ -73,21 +81,24 @@ pub(crate) fn draw(
         legend.push(LegendEntry {
             label: "reference".into(),
             colour: palette::REFERENCE,
-            dashed: true,
+            dash: Some((5, 3)),
+            width: 1,
         });
     }
     if panels.iter().any(|panel| !panel.levels.is_empty()) {
         legend.push(LegendEntry {
             label: "saturation limit".into(),
             colour: palette::LIMIT,
-            dashed: true,
+            dash: Some((5, 3)),
+            width: 1,
         });
     }
     if let Some(pickup) = options.pickup_time_s {
         legend.push(LegendEntry {
             label: format!("pickup (t = {pickup} s)"),
             colour: palette::PICKUP,
-            dashed: true,
+            dash: Some((5, 3)),
+            width: 1,
         });
     }
 
@@ -169,18 +180,10 @@ fn draw_header(
         let y =
             (TITLE_HEIGHT_PX + row as u32 * LEGEND_ROW_HEIGHT_PX + LEGEND_ROW_HEIGHT_PX / 2) as i32;
         let sample = [(x, y), (x + 24, y)];
-        if entry.dashed {
-            area.draw(&DashedPathElement::new(
-                sample,
-                5,
-                3,
-                entry.colour.stroke_width(1),
-            ))
-        } else {
-            area.draw(&PathElement::new(
-                sample,
-                entry.colour.stroke_width(RUN_STROKE_PX),
-            ))
+        let style = entry.colour.stroke_width(entry.width);
+        match entry.dash {
+            Some((dash, gap)) => area.draw(&DashedPathElement::new(sample, dash, gap, style)),
+            None => area.draw(&PathElement::new(sample, style)),
         }
         .map_err(drawing_error)?;
         area.draw(&Text::new(
@@ -219,28 +222,62 @@ fn draw_panel(
     area: &DrawingArea<SVGBackend<'_>, Shift>,
     panel: &Panel<'_>,
     time_range: (f64, f64),
-    colours: &[(String, RGBColor)],
+    colours: &[RunStyle],
     options: &FigureOptions,
 ) -> Result<(), PlotError> {
-    let value_range = padded(
-        extent(
-            panel
-                .lines
-                .iter()
-                .flat_map(|line| line.values.iter().copied())
-                .chain(panel.levels.iter().copied()),
-        )
-        .unwrap_or((0.0, 0.0)),
-    );
-
-    let mut chart = ChartBuilder::on(area)
+    let values = panel
+        .lines
+        .iter()
+        .flat_map(|line| line.values.iter().copied())
+        .chain(panel.levels.iter().copied());
+    let mut builder = ChartBuilder::on(area);
+    builder
         .caption(&panel.title, (FONT, 15))
         .margin(8)
         .margin_right(24)
         .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d(time_range.0..time_range.1, value_range.0..value_range.1)
-        .map_err(drawing_error)?;
+        .y_label_area_size(70);
+    if panel.log_y {
+        let value_range = log_range(values);
+        let chart = builder
+            .build_cartesian_2d(
+                time_range.0..time_range.1,
+                (value_range.0..value_range.1).log_scale(),
+            )
+            .map_err(drawing_error)?;
+        fill_chart(chart, panel, time_range, value_range, colours, options)
+    } else {
+        let value_range = padded(extent(values).unwrap_or((0.0, 0.0)));
+        let chart = builder
+            .build_cartesian_2d(time_range.0..time_range.1, value_range.0..value_range.1)
+            .map_err(drawing_error)?;
+        fill_chart(chart, panel, time_range, value_range, colours, options)
+    }
+}
+
+/// The positive extent of `values` widened by a fifth of a decade each side (a log axis cannot
+/// show zero or negative values, which are left out of the drawing).
+fn log_range(values: impl IntoIterator<Item = f64>) -> (f64, f64) {
+    let positive = values.into_iter().filter(|value| *value > 0.0);
+    match extent(positive) {
+        Some((low, high)) => (low / 10f64.powf(0.2), high * 10f64.powf(0.2)),
+        None => (0.1, 10.0),
+    }
+}
+
+/// Draws the axes, the lines, the levels and the pickup of `panel` into `chart`, on a linear or
+/// a logarithmic value axis.
+fn fill_chart<Y>(
+    mut chart: ChartContext<'_, SVGBackend<'_>, Cartesian2d<RangedCoordf64, Y>>,
+    panel: &Panel<'_>,
+    time_range: (f64, f64),
+    value_range: (f64, f64),
+    colours: &[RunStyle],
+    options: &FigureOptions,
+) -> Result<(), PlotError>
+where
+    Y: Ranged<ValueType = f64> + ValueFormatter<f64>,
+{
     chart
         .configure_mesh()
         .x_desc("t (s)")
@@ -258,14 +295,23 @@ fn draw_panel(
     let mut ordered: Vec<_> = panel.lines.iter().collect();
     ordered.sort_by_key(|line| line.kind == LineKind::Reference);
     for line in ordered {
-        let points = downsample_min_max(line.time, &line.values, time_range, pixel_columns);
+        let mut points = downsample_min_max(line.time, &line.values, time_range, pixel_columns);
+        if panel.log_y {
+            points.retain(|(_, value)| *value > 0.0);
+        }
         match line.kind {
-            LineKind::Run { colour } => chart
-                .draw_series(LineSeries::new(
-                    points,
-                    colours[colour].1.stroke_width(RUN_STROKE_PX),
-                ))
-                .map(|_| ()),
+            LineKind::Run { colour } => {
+                let run = &colours[colour];
+                let style = run.colour.stroke_width(RUN_STROKE_PX);
+                match run.dash {
+                    None => chart
+                        .draw_series(LineSeries::new(points, style))
+                        .map(|_| ()),
+                    Some((dash, gap)) => chart
+                        .draw_series(DashedLineSeries::new(points, dash, gap, style))
+                        .map(|_| ()),
+                }
+            }
             LineKind::Reference => chart
                 .draw_series(DashedLineSeries::new(
                     points,

@@ -15,7 +15,11 @@ pub enum Figure {
     Error,
     /// Figure 8: the thrust of each thruster, with the saturation limits dashed.
     Thrust,
-    /// The wall-clock solve time of the MPC/AMPC quadratic programme at every control step.
+    /// The rate of change of each thruster's thrust between trace samples (N/s), whose RMS
+    /// Table 1 reports.
+    ThrustRate,
+    /// The wall-clock solve time of the MPC/AMPC quadratic programme at every control step, on
+    /// a logarithmic axis.
     Solver,
     /// The AMPC's identified model parameters over time, one panel per parameter.
     Identification,
@@ -23,20 +27,23 @@ pub enum Figure {
 
 impl Figure {
     /// Every figure, in the order of the paper.
-    pub const ALL: [Figure; 5] = [
+    pub const ALL: [Figure; 6] = [
         Figure::Displacement,
         Figure::Error,
         Figure::Thrust,
+        Figure::ThrustRate,
         Figure::Solver,
         Figure::Identification,
     ];
 
-    /// The route name: `displacement`, `error`, `thrust`, `solver` or `identification`.
+    /// The route name: `displacement`, `error`, `thrust`, `thrust-rate`, `solver` or
+    /// `identification`.
     pub fn name(self) -> &'static str {
         match self {
             Figure::Displacement => "displacement",
             Figure::Error => "error",
             Figure::Thrust => "thrust",
+            Figure::ThrustRate => "thrust-rate",
             Figure::Solver => "solver",
             Figure::Identification => "identification",
         }
@@ -48,6 +55,9 @@ impl Figure {
             Figure::Displacement => "Displacement of the ROV in 6 DOF (Figure 6)",
             Figure::Error => "Desired minus actual displacement in 6 DOF (Figure 7)",
             Figure::Thrust => "Thrust in each propulsor (Figure 8)",
+            Figure::ThrustRate => {
+                "Rate of change of thrust in each propulsor (df_t/dt, as in Table 1)"
+            }
             Figure::Solver => "QP solve time per control step",
             Figure::Identification => "Identified model parameters",
         }
@@ -62,7 +72,9 @@ impl fmt::Display for Figure {
 
 /// The name is not one of [`Figure::ALL`].
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown figure {0:?}: expected displacement, error, thrust, solver or identification")]
+#[error(
+    "unknown figure {0:?}: expected displacement, error, thrust, thrust-rate, solver or identification"
+)]
 pub struct UnknownFigure(pub String);
 
 impl FromStr for Figure {

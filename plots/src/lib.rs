@@ -1,6 +1,6 @@
 //! Figures of rovlab runs as SVG: Figures 6-8 of the paper (displacement, tracking error and
-//! thrust per thruster), and for MPC/AMPC runs the solve time per step and the identified
-//! parameters, for one run or overlaid for several (one colour per controller, with a legend).
+//! thrust per thruster), the rate of change of thrust (Table 1's df_t/dt), and for MPC/AMPC runs
+//! the solve time per step (on a log axis) and the identified parameters, for one run or overlaid for several (one colour per controller, with a legend).
 //!
 //! Pure: no I/O, no clock. The input is trace columns by name ([`RunSeries`]); the output is an
 //! SVG document as a `String`. Long traces are reduced for drawing by min/max per pixel column
@@ -26,17 +26,21 @@ mod draw;
 mod error;
 mod figure;
 mod marks;
+mod names;
 mod options;
 mod palette;
 mod panels;
 mod series;
+mod thrust_panels;
 
 pub use downsample::{downsample_min_max, downsample_rows};
 pub use error::PlotError;
 pub use figure::{Figure, UnknownFigure};
 pub use marks::{ScenarioMarks, cubic_extremes, scenario_marks};
+pub use names::identified_parameter_label;
 pub use options::{FigureOptions, ThrustLimits};
 pub use series::{NamedSeries, RunSeries, SeriesKind, TIME_COLUMN};
+pub use thrust_panels::thrust_rate;
 
 /// Draws `figure` for `runs`, overlaid, as an SVG document.
 ///
@@ -63,13 +67,13 @@ pub fn render(
         .map(|label| {
             colours
                 .iter()
-                .position(|(known, _)| known == label)
+                .position(|style| style.label == *label)
                 .expect("every label has a colour")
         })
         .collect();
-    let panels = panels::build(figure, runs, options, &colour_of)?;
+    let (panels, columns) = panels::build(figure, runs, options, &colour_of)?;
     let title = options.title.as_deref().unwrap_or(figure.title());
-    draw::draw(title, &panels, &colours, options)
+    draw::draw(title, &panels, columns, &colours, options)
 }
 
 /// The time the payload was picked up: the first sample at which the trace's `payload_attached`

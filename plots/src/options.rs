@@ -26,6 +26,10 @@ pub struct FigureOptions {
     /// Saturation limits drawn in the thrust figure, one entry per thruster starting with
     /// thruster 1; a single entry applies to every thruster. Default empty (none drawn).
     pub thrust_limits: Vec<ThrustLimits>,
+    /// The thrust and thrust-rate figures: a row of panels per run (one per thruster), each on
+    /// its own scale, instead of every run overlaid in one panel per thruster (where a
+    /// chattering MF-HOSMC hides the others). Default `false`.
+    pub per_run: bool,
 }
 
 impl Default for FigureOptions {
@@ -36,6 +40,7 @@ impl Default for FigureOptions {
             title: None,
             pickup_time_s: None,
             thrust_limits: Vec::new(),
+            per_run: false,
         }
     }
 }

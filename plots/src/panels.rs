@@ -13,6 +13,8 @@ pub(crate) struct Panel<'a> {
     pub lines: Vec<Line<'a>>,
     /// Horizontal dashed lines across the panel (saturation limits), in the y unit.
     pub levels: Vec<f64>,
+    /// A logarithmic value axis (values that are not positive are left out).
+    pub log_y: bool,
 }
 
 /// One curve of a panel.
@@ -86,7 +88,7 @@ const DOFS: [Dof; 6] = [
 ];
 
 /// `(a) title`, ..., `(z) title`, then `(aa) title`, `(ab) title`, ...
-fn lettered(index: usize, title: &str) -> String {
+pub(crate) fn lettered(index: usize, title: &str) -> String {
     let letter = |index: usize| char::from(b'a' + (index % 26) as u8);
     let letters = if index < 26 {
         letter(index).to_string()
@@ -96,23 +98,31 @@ fn lettered(index: usize, title: &str) -> String {
     format!("({letters}) {title}")
 }
 
-/// The panels of `figure`. `colour_of(run)` is the legend entry of each run.
+/// The panels of `figure` and, where the figure asks for one, the number of panel columns.
+/// `colour_of(run)` is the legend entry of each run.
 pub(crate) fn build<'a>(
     figure: Figure,
     runs: &'a [RunSeries],
     options: &FigureOptions,
     colour_of: &[usize],
-) -> Result<Vec<Panel<'a>>, PlotError> {
-    match figure {
+) -> Result<(Vec<Panel<'a>>, Option<usize>), PlotError> {
+    let panels = match figure {
         Figure::Displacement => displacement(runs, colour_of),
         Figure::Error => error(runs, colour_of),
-        Figure::Thrust => thrust(runs, options, colour_of),
+        Figure::Thrust | Figure::ThrustRate => {
+            return crate::thrust_panels::build(figure, runs, options, colour_of);
+        }
         Figure::Solver => named(figure, SeriesKind::SolveTime, runs, colour_of),
         Figure::Identification => named(figure, SeriesKind::IdentifiedParameter, runs, colour_of),
-    }
+    }?;
+    Ok((panels, None))
 }
 
-fn required<'a>(run: &'a RunSeries, column: &str, figure: Figure) -> Result<&'a [f64], PlotError> {
+pub(crate) fn required<'a>(
+    run: &'a RunSeries,
+    column: &str,
+    figure: Figure,
+) -> Result<&'a [f64], PlotError> {
     run.column(column).ok_or_else(|| PlotError::MissingColumn {
         run: run.label.clone(),
         column: column.to_owned(),
@@ -152,6 +162,7 @@ fn displacement<'a>(
             y_label: format!("{} ({})", dof.symbol, dof.unit),
             lines,
             levels: Vec::new(),
+            log_y: false,
         });
     }
     Ok(panels)
@@ -226,57 +237,7 @@ fn error<'a>(runs: &'a [RunSeries], colour_of: &[usize]) -> Result<Vec<Panel<'a>
             y_label: format!("{}_d - {} ({})", dof.symbol, dof.symbol, dof.unit),
             lines,
             levels: Vec::new(),
-        });
-    }
-    Ok(panels)
-}
-
-/// Figure 8: `thrust_1`, `thrust_2`, ... for as many thrusters as any run has.
-fn thrust<'a>(
-    runs: &'a [RunSeries],
-    options: &FigureOptions,
-    colour_of: &[usize],
-) -> Result<Vec<Panel<'a>>, PlotError> {
-    let figure = Figure::Thrust;
-    let thrusters = runs
-        .iter()
-        .map(|run| {
-            (1..)
-                .take_while(|number| run.column(&format!("thrust_{number}")).is_some())
-                .count()
-        })
-        .max()
-        .unwrap_or(0);
-    if thrusters == 0 {
-        return Err(PlotError::MissingColumn {
-            run: runs[0].label.clone(),
-            column: "thrust_1".into(),
-            figure,
-        });
-    }
-    let mut panels = Vec::with_capacity(thrusters);
-    for index in 0..thrusters {
-        let number = index + 1;
-        let column = format!("thrust_{number}");
-        let mut lines = Vec::with_capacity(runs.len());
-        for (run, &colour) in runs.iter().zip(colour_of) {
-            if let Some(values) = run.column(&column) {
-                lines.push(Line {
-                    time: run.time(figure)?,
-                    values: Cow::Borrowed(values),
-                    kind: LineKind::Run { colour },
-                });
-            }
-        }
-        let levels = options
-            .thrust_limits_of(index)
-            .map(|limits| vec![limits.min_newtons, limits.max_newtons])
-            .unwrap_or_default();
-        panels.push(Panel {
-            title: lettered(index, &format!("thruster {number}")),
-            y_label: format!("f_t,{number} (N)"),
-            lines,
-            levels,
+            log_y: false,
         });
     }
     Ok(panels)
@@ -309,6 +270,7 @@ fn named<'a>(
                             y_label,
                             lines: Vec::new(),
                             levels: Vec::new(),
+                            log_y: kind == SeriesKind::SolveTime,
                         },
                     ));
                     panels.len() - 1

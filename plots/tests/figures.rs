@@ -391,3 +391,193 @@ fn runs_without_data_for_the_figure_are_left_out_of_the_legend() {
     assert!(labels.iter().any(|text| text == "AMPC"));
     assert!(!labels.iter().any(|text| text == "PID"), "{labels:?}");
 }
+
+/// The numbers of the y axes' tick labels of the document (right-aligned, left of the axis).
+fn numeric_texts(svg: &str) -> Vec<f64> {
+    let document = roxmltree::Document::parse(svg).unwrap();
+    document
+        .descendants()
+        .filter(|node| node.has_tag_name("text") && node.attribute("text-anchor") == Some("end"))
+        .filter_map(|node| node.text()?.trim().replace('−', "-").parse::<f64>().ok())
+        .collect()
+}
+
+#[test]
+fn the_thrust_rate_figure_has_a_panel_per_thruster_in_newtons_per_second() {
+    let svg = render(
+        Figure::ThrustRate,
+        &[paper_like_run("PID", 3000), paper_like_run("MPC", 3000)],
+        &FigureOptions::default(),
+    )
+    .unwrap();
+    let labels = texts(&svg);
+    for number in 1..=4 {
+        let axis = format!("df_t,{number}/dt (N/s)");
+        assert!(labels.contains(&axis), "{axis} missing");
+    }
+    assert_eq!(run_line_count(&svg, PID_STROKE), 4);
+    assert_eq!(run_line_count(&svg, MPC_STROKE), 4);
+    assert!(
+        labels
+            .iter()
+            .any(|text| text.contains("Rate of change of thrust"))
+    );
+    assert_eq!("thrust-rate".parse::<Figure>().unwrap(), Figure::ThrustRate);
+}
+
+#[test]
+fn the_thrust_rate_of_a_ramp_is_its_slope() {
+    // f = 30·sin(0.3 t + k): the rate is 9·cos(0.3 t + k), never above 9 N/s in size.
+    let run = paper_like_run("PID", 3000);
+    let time = run.column("t").unwrap();
+    let rate = rovlab_plots::thrust_rate(time, run.column("thrust_1").unwrap());
+    assert_eq!(rate.len(), time.len() - 1);
+    for (k, value) in rate.iter().enumerate() {
+        let middle = 0.5 * (time[k] + time[k + 1]);
+        let exact = 9.0 * (0.3 * middle + 1.0).cos();
+        assert!(
+            (value - exact).abs() < 1e-3,
+            "at {middle}: {value} vs {exact}"
+        );
+    }
+    let svg = render(Figure::ThrustRate, &[run], &FigureOptions::default()).unwrap();
+    let ticks = numeric_texts(&svg);
+    assert!(ticks.iter().all(|tick| tick.abs() <= 70.0), "{ticks:?}");
+}
+
+#[test]
+fn a_thrust_figure_per_run_gives_each_run_its_own_row_and_scale() {
+    let mut chattering = paper_like_run("MF-HOSMC", 3000);
+    for (name, values) in &mut chattering.columns {
+        if name.starts_with("thrust_") {
+            for (k, value) in values.iter_mut().enumerate() {
+                *value = if k % 2 == 0 { 900.0 } else { -900.0 };
+            }
+        }
+    }
+    let runs = [paper_like_run("PID", 3000), chattering];
+    let overlaid = render(Figure::Thrust, &runs, &FigureOptions::default()).unwrap();
+    let options = FigureOptions {
+        per_run: true,
+        ..FigureOptions::default()
+    };
+    let split = render(Figure::Thrust, &runs, &options).unwrap();
+    let labels = texts(&split);
+    for title in [
+        "(a) thruster 1, PID",
+        "(d) thruster 4, PID",
+        "(e) thruster 1, MF-HOSMC",
+        "(h) thruster 4, MF-HOSMC",
+    ] {
+        assert!(
+            labels.iter().any(|text| text == title),
+            "{title} missing: {labels:?}"
+        );
+    }
+    assert_eq!(run_line_count(&split, PID_STROKE), 4);
+    // PID's ±30 N is on its own scale: its panels have ticks of tens of newtons, which the
+    // overlaid figure (scaled to MF-HOSMC's ±900 N) has not.
+    let small = |svg: &str| {
+        numeric_texts(svg)
+            .iter()
+            .filter(|tick| tick.abs() > 0.0 && tick.abs() <= 40.0)
+            .count()
+    };
+    assert!(small(&split) >= 4 * 2, "{:?}", numeric_texts(&split));
+    assert_eq!(small(&overlaid), 0, "{:?}", numeric_texts(&overlaid));
+    // Per run is an option of the thrust figures only.
+    let displacement = render(Figure::Displacement, &runs, &options).unwrap();
+    assert!(texts(&displacement).iter().any(|text| text == "(f) ψ"));
+}
+
+#[test]
+fn the_solver_figure_has_a_log_axis_for_solve_times_over_decades() {
+    let steps: Vec<f64> = (0..700).map(|step| step as f64 * 0.1).collect();
+    let run = paper_like_run("MPC", 7000).with_series(NamedSeries {
+        kind: SeriesKind::SolveTime,
+        name: "solve time".into(),
+        unit: "ms".into(),
+        // 0.1 ms to 100 ms: three decades.
+        values: steps.iter().map(|t| 0.1 * 1000f64.powf(t / 69.9)).collect(),
+        time_s: steps,
+    });
+    let svg = render(Figure::Solver, &[run], &FigureOptions::default()).unwrap();
+    let ticks = numeric_texts(&svg);
+    // Decades as ticks: a linear axis over 0..100 has no tick at 0.1 or 1.
+    for decade in [0.1, 1.0, 10.0, 100.0] {
+        assert!(
+            ticks.iter().any(|tick| (tick - decade).abs() < 1e-9),
+            "no tick at {decade}: {ticks:?}"
+        );
+    }
+}
+
+#[test]
+fn identified_parameters_have_readable_names_and_units() {
+    let times: Vec<f64> = (0..28).map(|step| step as f64 * 2.5).collect();
+    let mut run = paper_like_run("AMPC", 7000);
+    for name in ["ident_a_zdot_zdot", "ident_b_zdot_Z", "ident_e_zdot"] {
+        let (label, unit) = rovlab_plots::identified_parameter_label(name).unwrap();
+        run = run.with_series(NamedSeries {
+            kind: SeriesKind::IdentifiedParameter,
+            name: label,
+            unit,
+            time_s: times.clone(),
+            values: times.iter().map(|t| -0.5 + 0.01 * t).collect(),
+        });
+    }
+    let svg = render(Figure::Identification, &[run], &FigureOptions::default()).unwrap();
+    let labels = texts(&svg);
+    for text in [
+        "(a) A[ż, ż]",
+        "A[ż, ż] (1/s)",
+        "(b) B[ż, Z]",
+        "B[ż, Z] (1/kg)",
+        "E[ż] (m/s²)",
+    ] {
+        assert!(
+            labels.iter().any(|label| label == text),
+            "{text} missing: {labels:?}"
+        );
+    }
+    assert!(!labels.iter().any(|label| label.contains("ident_")));
+}
+
+#[test]
+fn twenty_runs_get_twenty_colours_and_the_next_repeats_one_dashed() {
+    let runs: Vec<RunSeries> = (0..21)
+        .map(|k| paper_like_run(&format!("kp={k}"), 500))
+        .collect();
+    let svg = render(Figure::Thrust, &runs[..20], &FigureOptions::default()).unwrap();
+    let document = roxmltree::Document::parse(&svg).unwrap();
+    let mut solid: Vec<&str> = document
+        .descendants()
+        .filter(|node| node.has_tag_name("polyline"))
+        .filter(|node| node.attribute("points").unwrap().split_whitespace().count() > 2)
+        .filter_map(|node| node.attribute("stroke"))
+        .collect();
+    solid.sort();
+    solid.dedup();
+    assert_eq!(solid.len(), 20, "{solid:?}");
+
+    let first = document
+        .descendants()
+        .find(|node| {
+            node.has_tag_name("polyline")
+                && node.attribute("points").unwrap().split_whitespace().count() > 2
+        })
+        .and_then(|node| node.attribute("stroke"))
+        .unwrap()
+        .to_owned();
+    let strokes_of = |svg: &str| {
+        polyline_strokes(svg)
+            .iter()
+            .filter(|stroke| **stroke == first)
+            .count()
+    };
+    // Alone in its colour: four lines and the legend's sample.
+    assert_eq!(strokes_of(&svg), 5);
+    // The 21st run has the first's colour, drawn dashed: many short dashes of it besides.
+    let svg = render(Figure::Thrust, &runs, &FigureOptions::default()).unwrap();
+    assert!(strokes_of(&svg) > 50, "{} polylines", strokes_of(&svg));
+}

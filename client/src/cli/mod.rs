@@ -206,9 +206,13 @@ pub struct PlotArgs {
     /// A run or experiment id.
     #[arg(value_name = "RUN|EXPERIMENT")]
     pub id: String,
-    /// displacement (Figure 6) | error (Figure 7) | thrust (Figure 8) | solver | identification.
+    /// displacement (Figure 6) | error (Figure 7) | thrust (Figure 8) | thrust-rate | solver |
+    /// identification.
     #[arg(long)]
     pub figure: rovlab_plots::Figure,
+    /// The thrust figures with a row of panels per run, each on its own scale.
+    #[arg(long)]
+    pub per_run: bool,
     /// Output file; standard output without it.
     #[arg(short, long, value_name = "FILE.svg")]
     pub output: Option<PathBuf>,

@@ -38,11 +38,13 @@ pub async fn plot(client: &Client, arguments: PlotArgs) -> anyhow::Result<ExitCo
             Target::Run(run) => FigureOf::Run(&run.id),
             Target::Experiment(experiment) => FigureOf::Experiment(&experiment.id),
         };
-        client.figure_svg(of, arguments.figure.name()).await?
+        client
+            .figure_svg(of, arguments.figure.name(), arguments.per_run)
+            .await?
     };
     let svg = match from_server {
         Some(svg) => svg,
-        None => render_locally(client, &target, arguments.figure, arguments.width).await?,
+        None => render_locally(client, &target, &arguments).await?,
     };
     match &arguments.output {
         Some(path) => {
@@ -67,9 +69,9 @@ fn label_of(run: &pb::Run, label: &str) -> String {
 async fn render_locally(
     client: &Client,
     target: &Target,
-    which: Figure,
-    width_px: u32,
+    arguments: &PlotArgs,
 ) -> anyhow::Result<String> {
+    let (which, width_px) = (arguments.figure, arguments.width);
     if matches!(which, Figure::Solver | Figure::Identification) {
         bail!(
             "this server has no figure routes, and the {which} figure needs the controller's \
@@ -121,6 +123,7 @@ async fn render_locally(
             .pickup_time_s
             .or_else(|| rovlab_plots::pickup_time_s(&series[0])),
         thrust_limits: marks.thrust_limits,
+        per_run: arguments.per_run,
         ..FigureOptions::default()
     };
     Ok(rovlab_plots::render(which, &series, &options)?)

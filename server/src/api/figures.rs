@@ -4,7 +4,8 @@
 //!
 //! `GET /v1/runs/{id}/figures/{name}.svg`, `GET /v1/experiments/{id}/figures/{name}.svg` and
 //! `GET /v1/compare/figures/{name}.svg?runs=ID,ID`, with `name` one of `displacement`, `error`,
-//! `thrust`, `solver`, `identification` and an optional `width` in pixels. The pickup time and
+//! `thrust`, `thrust-rate`, `solver`, `identification`, an optional `width` in pixels and
+//! `per_run=true` (the thrust figures, a row of panels per run). The pickup time and
 //! the saturation limits come from the run's resolved scenario, read by
 //! [`rovlab_plots::scenario_marks`] (as the client reads them).
 //!
@@ -140,6 +141,10 @@ pub(crate) struct FigureQuery {
     width: Option<String>,
     /// Comma-separated run ids (the compare route only).
     runs: Option<String>,
+    /// `true`: the thrust and thrust-rate figures get a row of panels per run, each on its own
+    /// scale, instead of every run overlaid (default `false`; other figures ignore it).
+    #[param(value_type = Option<bool>)]
+    per_run: Option<String>,
 }
 
 impl FigureQuery {
@@ -150,13 +155,18 @@ impl FigureQuery {
                 .parse()
                 .map_err(|_| ServiceError::invalid("width", "must be a whole number of pixels"))?;
         }
+        options.per_run = match self.per_run.as_deref() {
+            None | Some("" | "false") => false,
+            Some("true") => true,
+            Some(_) => return Err(ServiceError::invalid("per_run", "must be true or false")),
+        };
         Ok(options)
     }
 }
 
 /// Figure of one run, as SVG.
 #[utoipa::path(
-    get, path = "/v1/runs/{id}/figures/{file}", params(("id" = String, Path), ("file" = String, Path, description = "displacement.svg | error.svg | thrust.svg | solver.svg | identification.svg", example = "displacement.svg"), FigureQuery),
+    get, path = "/v1/runs/{id}/figures/{file}", params(("id" = String, Path), ("file" = String, Path, description = "displacement.svg | error.svg | thrust.svg | thrust-rate.svg | solver.svg | identification.svg", example = "displacement.svg"), FigureQuery),
     responses(
         (status = 200, description = "The figure", content_type = "image/svg+xml", body = String),
         (status = 404, description = "No such run, experiment or figure (for these runs)", body = super::error::Problem, content_type = "application/problem+json"),
@@ -179,7 +189,7 @@ pub(crate) async fn run_figure(
 
 /// The runs of an experiment that have a trace, overlaid, as SVG.
 #[utoipa::path(
-    get, path = "/v1/experiments/{id}/figures/{file}", params(("id" = String, Path), ("file" = String, Path, description = "displacement.svg | error.svg | thrust.svg | solver.svg | identification.svg", example = "displacement.svg"), FigureQuery),
+    get, path = "/v1/experiments/{id}/figures/{file}", params(("id" = String, Path), ("file" = String, Path, description = "displacement.svg | error.svg | thrust.svg | thrust-rate.svg | solver.svg | identification.svg", example = "displacement.svg"), FigureQuery),
     responses(
         (status = 200, description = "The figure", content_type = "image/svg+xml", body = String),
         (status = 404, description = "No such run, experiment or figure (for these runs)", body = super::error::Problem, content_type = "application/problem+json"),
@@ -218,7 +228,7 @@ pub(crate) async fn experiment_figure(
 
 /// Any runs, overlaid, labelled by controller (and by run id where two share a controller).
 #[utoipa::path(
-    get, path = "/v1/compare/figures/{file}", params(("file" = String, Path, description = "displacement.svg | error.svg | thrust.svg | solver.svg | identification.svg", example = "displacement.svg"), FigureQuery),
+    get, path = "/v1/compare/figures/{file}", params(("file" = String, Path, description = "displacement.svg | error.svg | thrust.svg | thrust-rate.svg | solver.svg | identification.svg", example = "displacement.svg"), FigureQuery),
     responses(
         (status = 200, description = "The figure", content_type = "image/svg+xml", body = String),
         (status = 404, description = "No such run, experiment or figure (for these runs)", body = super::error::Problem, content_type = "application/problem+json"),
@@ -327,27 +337,28 @@ fn wanted_channel(figure: Figure, channel: &str) -> bool {
         || match figure {
             Figure::Displacement => pose || reference,
             Figure::Error => pose || reference || error,
-            Figure::Thrust => thrust,
+            Figure::Thrust | Figure::ThrustRate => thrust,
             Figure::Solver | Figure::Identification => false,
         }
 }
 
 /// How a stored series is drawn: by the solver figure (solve times, in ms) or the
-/// identification figure (the AMPC's `ident_*` parameters and its fit residual).
-fn series_kind(name: &str) -> Option<(SeriesKind, String, &'static str, f64)> {
+/// identification figure (the AMPC's `ident_*` parameters and its fit residual, by their
+/// readable names and units, [`rovlab_plots::identified_parameter_label`]).
+fn series_kind(name: &str) -> Option<(SeriesKind, String, String, f64)> {
     let solve = name.contains("solve_time") || name.contains("solve_seconds");
     if solve {
         let seconds = name.ends_with("_s") || name.contains("seconds");
         let scale = if seconds { 1e3 } else { 1.0 };
-        return Some((SeriesKind::SolveTime, "solve time".into(), "ms", scale));
+        return Some((
+            SeriesKind::SolveTime,
+            "solve time".into(),
+            "ms".into(),
+            scale,
+        ));
     }
-    let parameter = ["ident_a_", "ident_b_", "ident_e_"]
-        .iter()
-        .any(|prefix| name.starts_with(prefix));
-    if parameter || name == "ident_fit_rms" {
-        return Some((SeriesKind::IdentifiedParameter, name.to_string(), "", 1.0));
-    }
-    None
+    let (label, unit) = rovlab_plots::identified_parameter_label(name)?;
+    Some((SeriesKind::IdentifiedParameter, label, unit, 1.0))
 }
 
 impl FigureState {
@@ -379,7 +390,7 @@ impl FigureState {
                         series = series.with_series(NamedSeries {
                             kind,
                             name,
-                            unit: unit.into(),
+                            unit,
                             time_s: stored.time_s,
                             values: stored
                                 .values
@@ -509,11 +520,13 @@ mod tests {
     #[test]
     fn solve_times_in_seconds_are_drawn_in_milliseconds() {
         let (kind, _, unit, scale) = series_kind("mpc_solve_seconds").unwrap();
-        assert_eq!((kind, unit, scale), (SeriesKind::SolveTime, "ms", 1e3));
         assert_eq!(
-            series_kind("ident_a_w_w").map(|s| s.0),
-            Some(SeriesKind::IdentifiedParameter)
+            (kind, unit.as_str(), scale),
+            (SeriesKind::SolveTime, "ms", 1e3)
         );
+        let (kind, name, unit, _) = series_kind("ident_a_zdot_zdot").unwrap();
+        assert_eq!(kind, SeriesKind::IdentifiedParameter);
+        assert_eq!((name.as_str(), unit.as_str()), ("A[ż, ż]", "1/s"));
         assert!(series_kind("rls_alarm").is_none());
         assert!(series_kind("ident_rejected").is_none());
     }

@@ -99,6 +99,15 @@ async fn every_figure_of_a_finished_run_is_svg_with_its_legend() {
     assert_has(&thrust, "saturation limit", "legend");
     assert_has(&thrust, "(d) thruster 4", "panel");
 
+    let rate = figure(&app, &format!("/v1/runs/{id}/figures/thrust-rate.svg")).await;
+    assert_has(
+        &rate,
+        "Rate of change of thrust in each propulsor (df_t/dt, as in Table 1)",
+        "title",
+    );
+    assert_has(&rate, "df_t,1/dt (N/s)", "axis");
+    assert_has(&rate, "(d) thruster 4", "panel");
+
     // A PID run has no QP and identifies nothing: there is no such figure for it.
     for name in ["solver", "identification"] {
         let response = app.get(&format!("/v1/runs/{id}/figures/{name}.svg")).await;
@@ -142,10 +151,36 @@ async fn an_experiment_figure_overlays_every_controller_with_one_legend_entry_ea
     );
     let ampc = &run_ids[4];
     let alone = figure(&app, &format!("/v1/runs/{ampc}/figures/identification.svg")).await;
+    // By readable names with units (`A[ż, ż] (1/s)`), not the series keys (`ident_a_zdot_zdot`).
     assert!(
-        alone.iter().any(|text| text.contains("ident_")),
-        "identified parameters are drawn: {alone:?}"
+        !alone.iter().any(|text| text.contains("ident_")),
+        "{alone:?}"
     );
+    assert!(
+        alone.iter().any(|text| {
+            (text.starts_with("A[") || text.starts_with("B[") || text.starts_with("E["))
+                && text.ends_with(')')
+        }),
+        "identified parameters are drawn with their units: {alone:?}"
+    );
+
+    // Figure 8 with a row per controller: MF-HOSMC's chattering no longer sets every scale.
+    let split = figure(
+        &app,
+        &format!("/v1/experiments/{id}/figures/thrust.svg?per_run=true"),
+    )
+    .await;
+    assert_has(&split, "(a) thruster 1, PID", "per-run panel");
+    assert_has(&split, "(f) thruster 2, MF-HOSMC", "per-run panel");
+    assert_has(&split, "(t) thruster 4, AMPC", "per-run panel");
+    let overlaid = figure(&app, &format!("/v1/experiments/{id}/figures/thrust.svg")).await;
+    assert!(!overlaid.iter().any(|text| text.contains(", PID")));
+    let response = app
+        .get(&format!(
+            "/v1/experiments/{id}/figures/thrust.svg?per_run=yes"
+        ))
+        .await;
+    assert_problem(response, 422, "per_run").await;
 
     // The solver figure needs a solve-time series; whether the core reports one or not, the
     // answer is a figure with the MPC runs or a 404 naming the figure, never a 5xx.
@@ -261,5 +296,30 @@ async fn a_run_without_a_trace_yet_has_no_figure_yet() {
         .post_json(&format!("/v1/runs/{id}/cancel"), &json!({}))
         .await;
     app.wait_until_ended(&id).await;
+    app.stop().await;
+}
+
+/// The figure names and the per_run option are in /openapi.json (schemathesis reads it).
+#[tokio::test]
+async fn the_openapi_document_names_the_new_figure_and_option() {
+    let app = spawn_app().await;
+    let document = app.get_json("/openapi.json").await;
+    let route = &document["paths"]["/v1/experiments/{id}/figures/{file}"]["get"];
+    let parameters = route["parameters"].as_array().unwrap();
+    let names: Vec<&str> = parameters
+        .iter()
+        .map(|p| p["name"].as_str().unwrap())
+        .collect();
+    assert!(names.contains(&"per_run"), "{names:?}");
+    let file = parameters.iter().find(|p| p["name"] == "file").unwrap();
+    assert!(
+        file["description"]
+            .as_str()
+            .unwrap()
+            .contains("thrust-rate.svg"),
+        "{file}"
+    );
+    let per_run = parameters.iter().find(|p| p["name"] == "per_run").unwrap();
+    assert_eq!(per_run["schema"]["type"], "boolean", "{per_run}");
     app.stop().await;
 }
