@@ -79,7 +79,7 @@ pub(crate) fn draw(
 /// reference, the saturation limits and the pickup when the figure shows them.
 fn legend_entries(
     panels: &[Panel<'_>],
-    colours: &[(String, RGBColor)],
+    colours: &[RunStyle],
     options: &FigureOptions,
 ) -> Vec<LegendEntry> {
     let drawn = |index: usize| {

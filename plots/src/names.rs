@@ -5,8 +5,11 @@
 //! state names `x y z psi xdot ydot zdot psidot` and the inputs `X Y Z N` (forces in N, the yaw
 //! moment in N·m); and the fit's RMS one-step error as `ident_fit_rms`.
 
-/// (symbol, unit as exponents of (m, s, rad, kg)) of a state.
-fn state(name: &str) -> Option<(&'static str, [i32; 4])> {
+/// A symbol and its unit as exponents of (m, s, rad, kg).
+type Quantity = (&'static str, [i32; 4]);
+
+/// The symbol and unit of a state.
+fn state(name: &str) -> Option<Quantity> {
     Some(match name {
         "x" => ("x", [1, 0, 0, 0]),
         "y" => ("y", [1, 0, 0, 0]),
@@ -21,7 +24,7 @@ fn state(name: &str) -> Option<(&'static str, [i32; 4])> {
 }
 
 /// (symbol, unit) of an input: forces in N = kg·m/s², the yaw moment in N·m.
-fn input(name: &str) -> Option<(&'static str, [i32; 4])> {
+fn input(name: &str) -> Option<Quantity> {
     Some(match name {
         "X" | "Y" | "Z" => (
             match name {
@@ -88,7 +91,8 @@ pub fn identified_parameter_label(name: &str) -> Option<(String, String)> {
         let (row, unit) = derivative(rest)?;
         return Some((format!("E[{row}]"), format_unit(unit)));
     }
-    let (matrix, rest, column): (&str, &str, fn(&str) -> Option<(&'static str, [i32; 4])>) =
+    type Lookup = fn(&str) -> Option<Quantity>;
+    let (matrix, rest, column): (&str, &str, Lookup) =
         if let Some(rest) = name.strip_prefix("ident_a_") {
             ("A", rest, state)
         } else if let Some(rest) = name.strip_prefix("ident_b_") {

@@ -187,13 +187,8 @@ impl Service {
         let columns: Vec<(String, String)> = runs
             .iter()
             .map(|run| {
-                let name = if run.experiment_id.is_some() && request.run_ids.is_empty() {
-                    &run.label
-                } else if run.name.is_empty() {
-                    &run.label
-                } else {
-                    &run.name
-                };
+                let by_label = request.run_ids.is_empty() || run.name.is_empty();
+                let name = if by_label { &run.label } else { &run.name };
                 (run.id.clone(), column_heading(name, &run.controller))
             })
             .collect();
