@@ -123,7 +123,11 @@ async function dashboardScenario(t) {
     await page.getByRole("button", { name: "Submit run" }).click();
     const message = page.locator('#scenario-message[data-kind="error"]');
     await message.waitFor({ timeout: 10_000 });
-    assert.match(await message.textContent(), /controller/);
+    const text = await message.textContent();
+    // The field, then its rule: not "[object HTMLElement],: unknown controller".
+    assert.match(text, /^controller: /, text);
+    assert.doesNotMatch(text, /object/, text);
+    assert.equal(await message.locator("code").textContent(), "controller");
   });
 
   await t.test("a scenario from the box is queued and selected", async () => {
@@ -164,12 +168,86 @@ async function dashboardScenario(t) {
     assert.match(image.src, /\/v1\/experiments\/exp_[^/]+\/figures\/displacement\.svg/);
     assert.ok(image.complete && image.width > 0 && image.height > 0, `a rendered image: ${JSON.stringify(image)}`);
 
-    await page.getByRole("tab", { name: /Thrust/ }).click();
+    await page.getByRole("tab", { name: /^Thrust Fig/ }).click();
     await page.locator('#figure-image[src*="/figures/thrust.svg"]').waitFor({ timeout: 30_000 });
     const thrustWidth = await page.locator("#figure-image").evaluate((img) => img.naturalWidth);
     assert.ok(thrustWidth > 0);
+    await page.getByRole("tab", { name: /^Thrust rate/ }).click();
+    await page.locator('#figure-image[src*="/figures/thrust-rate.svg"]').waitFor({ timeout: 30_000 });
     await page.getByRole("tab", { name: /Displacement/ }).click();
     await page.locator('#figure-image[src*="/figures/displacement.svg"]').waitFor({ timeout: 30_000 });
+  });
+
+  await t.test("experiments are named by their name, in the list and from a run", async () => {
+    await page.locator("#experiments .item .name", { hasText: "Paper suite (Table 1)" }).first().waitFor({ timeout: 10_000 });
+    await page.locator("#runs .item", { hasText: "Paper suite (Table 1): MPC" }).first().click();
+    const link = page.locator("#selection-body a[data-experiment-link]");
+    await link.waitFor({ timeout: 10_000 });
+    assert.equal(await link.textContent(), "Paper suite (Table 1)");
+    await link.click();
+    await page.locator('#comparison-table[data-filled="true"][data-columns="5"]').waitFor({ timeout: 30_000 });
+  });
+
+  await t.test("an unstable run is never marked best", async () => {
+    const table = page.locator("#comparison-table");
+    const unstable = await table.locator('tr[data-metric="unstable"] td').allTextContents();
+    const unstableColumns = unstable.map((text, index) => (text === "yes" ? index : -1)).filter((index) => index >= 0);
+    assert.ok(unstableColumns.length > 0, `the paper suite has an unstable run: ${unstable}`);
+    const rows = await table.locator("tbody tr[data-metric]").all();
+    for (const row of rows) {
+      const cells = await row.locator("td").evaluateAll((tds) => tds.map((td) => td.classList.contains("best")));
+      for (const column of unstableColumns) assert.equal(cells[column], false, `${await row.getAttribute("data-metric")}: the unstable column is not best`);
+    }
+    assert.ok(await table.locator("td.best").count() > 0, "stable runs are still marked");
+  });
+
+  await t.test("runs of different experiments are compared, headed by name and controller", async () => {
+    await page.locator('#runs [data-pick]').first().waitFor();
+    const pidRun = page.locator("#runs li", { hasText: "browser PID" }).locator("[data-pick]");
+    const ampcRun = page.locator("#runs li", { hasText: "Paper suite (Table 1): AMPC" }).locator("[data-pick]");
+    await pidRun.check();
+    await ampcRun.check();
+    await page.getByRole("button", { name: "Compare 2 selected" }).click();
+    const table = page.locator('#comparison-table[data-columns="2"]');
+    await table.waitFor({ timeout: 30_000 });
+    const headers = await table.locator("thead th").allTextContents();
+    // The name says PID already, so it stands alone; the suite's run has its experiment's name.
+    assert.ok(headers[1].startsWith("browser PID"), headers.join(" | "));
+    assert.ok(headers[2].startsWith("Paper suite (Table 1): AMPC"), headers.join(" | "));
+    await page.locator('#figure-image[src*="/v1/compare/figures/"]').waitFor({ timeout: 30_000 });
+    const src = await page.locator("#figure-image").getAttribute("src");
+    assert.match(src, /runs=[^&]+,[^&]+/);
+    await pidRun.uncheck();
+    await ampcRun.uncheck();
+  });
+
+  await t.test("a sweep of ten runs has readable columns in ten distinct colours", async () => {
+    const values = [100, 150, 200, 250, 300, 350, 400, 450, 500, 550];
+    const submitted = await page.evaluate(async (kp) => {
+      const response = await fetch("/v1/experiments", {
+        method: "POST", headers: { "content-type": "application/json" },
+        body: JSON.stringify({ preset: "paper", controller: "pid", name: "kp sweep",
+          sweep: { parameters: [{ path: "/controller/kp/0", values: kp }] } }),
+      });
+      return response.json();
+    }, values);
+    await page.locator("#experiments .item", { hasText: "kp sweep" }).first().click();
+    const table = page.locator('#comparison-table[data-columns="10"]');
+    await table.waitFor({ timeout: 30_000 });
+    const boxes = await table.locator("thead th").evaluateAll((ths) => ths.map((th) => {
+      const box = th.getBoundingClientRect();
+      return { left: box.left, right: box.right, overflows: th.scrollWidth > th.clientWidth + 1 };
+    }));
+    for (const [index, box] of boxes.entries()) {
+      assert.equal(box.overflows, false, `heading ${index} fits its cell`);
+      if (index > 0) assert.ok(box.left >= boxes[index - 1].right - 1, `heading ${index} does not overlap the one before`);
+    }
+    const headers = await table.locator("thead th").allTextContents();
+    assert.ok(headers[1].startsWith("/controller/kp/0=100 (PID)"), headers.join(" | "));
+    const colours = await table.locator("thead th .swatch").evaluateAll((swatches) => swatches.map((s) => s.dataset.colour));
+    assert.equal(colours.length, 10);
+    assert.equal(new Set(colours).size, 10, `ten distinct colours: ${colours}`);
+    assert.ok(submitted.run_ids.length === 10);
   });
 
   mkdirSync(dirname(screenshotPath), { recursive: true });
