@@ -47,6 +47,12 @@ def stubs(tmp_path_factory):
         str(PROTO_FILE),
     ])
     assert code == 0, "protoc failed"
+    # Regular packages, so that these stubs win over any `rovlab` installed in site-packages (a
+    # namespace package loses to a regular one wherever it is on the path).
+    for package in (out / "rovlab", out / "rovlab" / "v1"):
+        (package / "__init__.py").touch()
+    for name in [name for name in sys.modules if name == "rovlab" or name.startswith("rovlab.")]:
+        del sys.modules[name]
     sys.path.insert(0, str(out))
     pb = importlib.import_module("rovlab.v1.rovlab_pb2")
     pb_grpc = importlib.import_module("rovlab.v1.rovlab_pb2_grpc")
