@@ -86,24 +86,44 @@ pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
          started_ms = ?, progress = 0 \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
-         RETURNING id, attempts, scenario_json, duration_s",
+         RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s",
     )
     .bind(&token)
     .bind(lease_end(lease))
     .bind(now_ms())
     .fetch_optional(&mut *tx)
     .await?;
+    let Some(row) = row else {
+        tx.commit().await?;
+        return Ok(None);
+    };
+    let patch: Option<String> = row.try_get("scenario_patch_json")?;
+    let base: Option<String> = match &patch {
+        Some(_) => sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = ?")
+            .bind(row.try_get::<Option<String>, _>("experiment_id")?)
+            .fetch_optional(&mut *tx)
+            .await?
+            .flatten(),
+        None => None,
+    };
     tx.commit().await?;
-    row.map(|row| {
-        Ok(Claim {
-            run_id: row.try_get("id")?,
-            token,
-            attempt: row.try_get("attempts")?,
-            scenario_json: row.try_get("scenario_json")?,
-            duration_s: row.try_get("duration_s")?,
-        })
-    })
-    .transpose()
+    let scenario_json = match (patch, base) {
+        (Some(patch), Some(base)) => crate::scenario_patch::rebuild(&base, &patch)
+            .map_err(|error| sqlx::Error::Decode(error.into()))?,
+        (Some(_), None) => {
+            return Err(sqlx::Error::Decode(
+                "a run stored as a patch has no base scenario".into(),
+            ));
+        }
+        (None, _) => row.try_get("scenario_json")?,
+    };
+    Ok(Some(Claim {
+        run_id: row.try_get("id")?,
+        token,
+        attempt: row.try_get("attempts")?,
+        scenario_json,
+        duration_s: row.try_get("duration_s")?,
+    }))
 }
 
 /// Extends the lease of a claim and records its progress; tells whether cancellation was asked.
@@ -213,13 +233,64 @@ pub async fn release(store: &Store, claim: &Claim) -> DbResult<bool> {
 /// Returns runs whose lease expired (their worker died or hung) to the queue; a run claimed
 /// `max_attempts` times is marked failed instead, and one whose cancellation was asked, cancelled.
 pub async fn reap_expired(store: &Store, max_attempts: u32) -> DbResult<Reaped> {
+    reap_expired_noting(store, max_attempts, None).await
+}
+
+/// Takes back the attempt of claims that lapsed because the storage refused their writes (their
+/// worker could not renew, or could not store the result before the lease ended): the storage
+/// failed, not the run. Only claims whose lease has expired are changed (the reaper re-queues
+/// them next), with `cause` as their error until they run again. Returns the claim tokens to
+/// look at again later: those still held under a live lease.
+pub async fn refund_attempts(
+    store: &Store,
+    tokens: &[String],
+    cause: &str,
+) -> DbResult<Vec<String>> {
+    let now = now_ms();
+    let error = format!("its worker could not write to the database ({cause}); queued again");
+    let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    let mut later = Vec::new();
+    for token in tokens {
+        let refunded = sqlx::query(
+            "UPDATE runs SET attempts = MAX(attempts - 1, 0), error = ? \
+             WHERE claim_token = ? AND status = 'running' AND lease_expires_ms < ?",
+        )
+        .bind(&error)
+        .bind(token)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if refunded == 0 {
+            let held: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM runs WHERE claim_token = ? AND status = 'running'",
+            )
+            .bind(token)
+            .fetch_one(&mut *tx)
+            .await?;
+            if held > 0 {
+                later.push(token.clone());
+            }
+        }
+    }
+    tx.commit().await?;
+    Ok(later)
+}
+
+/// [`reap_expired`], with `note` appended to the error of runs marked failed (the last storage
+/// fault, which may be why their workers stopped renewing).
+pub async fn reap_expired_noting(
+    store: &Store,
+    max_attempts: u32,
+    note: Option<&str>,
+) -> DbResult<Reaped> {
     let now = now_ms();
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let rows = sqlx::query(
         "UPDATE runs SET \
            status = CASE WHEN cancel_requested = 1 THEN 'cancelled' WHEN attempts >= ?1 THEN 'failed' ELSE 'queued' END, \
            error = CASE WHEN cancel_requested = 0 AND attempts >= ?1 \
-                   THEN 'its worker stopped renewing its lease ' || attempts || ' times' ELSE error END, \
+                   THEN 'its worker stopped renewing its lease ' || attempts || ' times' || COALESCE(?3, '') ELSE error END, \
            finished_ms = CASE WHEN cancel_requested = 1 OR attempts >= ?1 THEN ?2 ELSE NULL END, \
            progress = 0, claim_token = NULL, lease_expires_ms = NULL \
          WHERE status = 'running' AND lease_expires_ms < ?2 \
@@ -227,6 +298,7 @@ pub async fn reap_expired(store: &Store, max_attempts: u32) -> DbResult<Reaped> 
     )
     .bind(i64::from(max_attempts))
     .bind(now)
+    .bind(note)
     .fetch_all(&mut *tx)
     .await?;
     tx.commit().await?;

@@ -43,12 +43,15 @@ impl ApiError {
             ServiceError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ServiceError::NotFound { .. } => StatusCode::NOT_FOUND,
             ServiceError::Conflict { .. } => StatusCode::CONFLICT,
-            ServiceError::QueueFull { .. } | ServiceError::RateLimited { .. } => {
-                StatusCode::TOO_MANY_REQUESTS
-            }
+            ServiceError::QueueFull { .. }
+            | ServiceError::ClientQuota { .. }
+            | ServiceError::RateLimited { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ServiceError::Busy { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Unauthenticated { .. } => StatusCode::UNAUTHORIZED,
             ServiceError::Forbidden { .. } => StatusCode::FORBIDDEN,
-            ServiceError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+            ServiceError::Unavailable | ServiceError::StorageUnavailable { .. } => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
             ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -62,10 +65,13 @@ impl ApiError {
             ServiceError::NotFound { .. } => "not-found",
             ServiceError::Conflict { .. } => "conflict",
             ServiceError::QueueFull { .. } => "queue-full",
+            ServiceError::ClientQuota { .. } => "client-quota",
+            ServiceError::Busy { .. } => "busy",
             ServiceError::RateLimited { .. } => "rate-limited",
             ServiceError::Unauthenticated { .. } => "unauthenticated",
             ServiceError::Forbidden { .. } => "forbidden",
             ServiceError::Unavailable => "shutting-down",
+            ServiceError::StorageUnavailable { .. } => "storage-unavailable",
             ServiceError::Internal(_) => "internal",
         };
         Problem {
@@ -121,12 +127,13 @@ pub fn to_status(error: ServiceError) -> tonic::Status {
         | ServiceError::TooLarge { .. } => Code::InvalidArgument,
         ServiceError::NotFound { .. } => Code::NotFound,
         ServiceError::Conflict { .. } => Code::FailedPrecondition,
-        ServiceError::QueueFull { .. } | ServiceError::RateLimited { .. } => {
-            Code::ResourceExhausted
-        }
+        ServiceError::QueueFull { .. }
+        | ServiceError::ClientQuota { .. }
+        | ServiceError::RateLimited { .. } => Code::ResourceExhausted,
+        ServiceError::Busy { .. } => Code::Unavailable,
         ServiceError::Unauthenticated { .. } => Code::Unauthenticated,
         ServiceError::Forbidden { .. } => Code::PermissionDenied,
-        ServiceError::Unavailable => Code::Unavailable,
+        ServiceError::Unavailable | ServiceError::StorageUnavailable { .. } => Code::Unavailable,
         ServiceError::Internal(message) => {
             error!(%message, "internal error");
             Code::Internal

@@ -15,7 +15,7 @@
 use std::str::FromStr;
 
 use axum::Router;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -26,6 +26,7 @@ use rovlab_plots::{
 };
 
 use super::error::ApiError;
+use super::extract::ApiPath;
 use super::rest::Params;
 use crate::service::{MAX_COMPARED_RUNS, RunView, Service, ServiceError, TraceRequest};
 
@@ -43,6 +44,9 @@ pub fn router(service: Service) -> Router {
             get(experiment_figure),
         )
         .route("/v1/compare/figures/{file}", get(compare_figure))
+        .route_layer(axum::middleware::from_fn(
+            super::extract::refuse_unknown_query,
+        ))
         .with_state(state)
 }
 
@@ -145,6 +149,9 @@ pub(crate) struct FigureQuery {
     /// scale, instead of every run overlaid (default `false`; other figures ignore it).
     #[param(value_type = Option<bool>)]
     per_run: Option<String>,
+    /// Ignored: a version a client adds so caches fetch the figure again (the dashboard's `v`).
+    #[allow(dead_code)]
+    v: Option<String>,
 }
 
 impl FigureQuery {
@@ -176,7 +183,7 @@ impl FigureQuery {
 )]
 pub(crate) async fn run_figure(
     State(state): State<FigureState>,
-    Path((id, file)): Path<(String, String)>,
+    ApiPath((id, file)): ApiPath<(String, String)>,
     Params(params): Params<FigureQuery>,
 ) -> FigureResult {
     let figure = parse_figure(&file)?;
@@ -199,7 +206,7 @@ pub(crate) async fn run_figure(
 )]
 pub(crate) async fn experiment_figure(
     State(state): State<FigureState>,
-    Path((id, file)): Path<(String, String)>,
+    ApiPath((id, file)): ApiPath<(String, String)>,
     Params(params): Params<FigureQuery>,
 ) -> FigureResult {
     let figure = parse_figure(&file)?;
@@ -238,7 +245,7 @@ pub(crate) async fn experiment_figure(
 )]
 pub(crate) async fn compare_figure(
     State(state): State<FigureState>,
-    Path(file): Path<String>,
+    ApiPath(file): ApiPath<String>,
     Params(params): Params<FigureQuery>,
 ) -> FigureResult {
     let figure = parse_figure(&file)?;

@@ -2,12 +2,16 @@
 
 pub mod auth;
 pub mod dashboard;
+pub mod edits;
 pub mod error;
+pub mod extract;
 pub mod figures;
 pub mod grpc;
+mod grpc_edits;
 pub mod rate_limit;
 pub mod rest;
 pub mod serve;
+pub mod trace_body;
 
 use std::convert::Infallible;
 

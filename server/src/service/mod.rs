@@ -4,11 +4,15 @@
 //! [`request`], once. The service knows the workers only through the [`Registry`] of runs they
 //! are simulating and the [`Telemetry`] they record into.
 
+mod batch;
+mod edits;
 mod error;
 pub mod events;
 mod experiments;
+mod limits;
 pub mod request;
 mod runs;
+mod trace_reader;
 mod traces;
 pub mod views;
 
@@ -17,15 +21,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use tokio::sync::{Notify, watch};
 
+pub use edits::{Deleted, EditRequest};
 pub use error::ServiceError;
 pub use events::{EventBus, RunEvent};
 pub use experiments::ComparisonRequest;
 pub use request::{ExperimentRequest, RunOverride, RunRequest, Sweep, SweepParameter};
 pub use runs::ListRuns;
+pub use trace_reader::{TraceBlocks, TracePlan};
 pub use traces::{DecodedSeries, TraceRequest, TraceShape};
 pub use views::{
-    Comparison, ExperimentRunView, ExperimentView, MetricsView, Page, RunView, SeriesData,
-    SeriesView, Submitted, SubmittedExperiment, TraceData,
+    Comparison, ExperimentRunView, ExperimentView, MetricsView, Page, RunSummary, RunView,
+    SeriesData, SeriesView, Submitted, SubmittedExperiment, TraceData,
 };
 
 use crate::config::Config;
@@ -64,6 +70,8 @@ struct Inner {
     closing: watch::Sender<bool>,
     telemetry: Arc<Telemetry>,
     code_version: String,
+    /// Permits of concurrent trace reads (`--max-concurrent-trace-reads`).
+    trace_reads: Arc<tokio::sync::Semaphore>,
 }
 
 fn page_token(seq: i64) -> String {
@@ -88,8 +96,8 @@ fn parse_page_token(token: Option<&str>) -> Result<Option<i64>, ServiceError> {
 
 fn page_size(size: Option<u32>) -> Result<u32, ServiceError> {
     match size {
-        None | Some(0) => Ok(DEFAULT_PAGE_SIZE),
-        Some(size) if size <= MAX_PAGE_SIZE => Ok(size),
+        None => Ok(DEFAULT_PAGE_SIZE),
+        Some(size) if (1..=MAX_PAGE_SIZE).contains(&size) => Ok(size),
         Some(_) => Err(ServiceError::invalid(
             "page_size",
             format!("must be 1 to {MAX_PAGE_SIZE}"),
@@ -106,7 +114,6 @@ impl Service {
         Service {
             inner: Arc::new(Inner {
                 store,
-                config,
                 events: EventBus::new(4096),
                 running: Arc::default(),
                 work: Arc::new(Notify::new()),
@@ -114,6 +121,10 @@ impl Service {
                 closing: watch::channel(false).0,
                 telemetry: Arc::default(),
                 code_version: code_version(),
+                trace_reads: Arc::new(tokio::sync::Semaphore::new(
+                    config.max_concurrent_trace_reads.max(1),
+                )),
+                config,
             }),
         }
     }
@@ -164,10 +175,36 @@ impl Service {
         }
     }
 
+    /// Submissions: accepting, and the storage has room (see [`Self::check_storage`]).
+    fn check_writable(&self) -> Result<(), ServiceError> {
+        self.check_accepting()?;
+        self.check_storage()
+    }
+
+    /// Ready: accepting, and the storage takes writes (see [`Self::check_storage`]).
     pub async fn ready(&self) -> Result<(), ServiceError> {
         self.check_accepting()?;
         self.inner.store.ping().await?;
+        self.check_storage()?;
+        let health = self.inner.store.health();
+        if let Some(cause) = health.fault_within(crate::storage::FAULT_MEMORY) {
+            return Err(ServiceError::storage(cause));
+        }
+        if let Err(error) = self.inner.store.probe_write().await {
+            if let Some(cause) = crate::storage::fault_cause(&error) {
+                health.record_fault(&cause);
+            }
+            return Err(error.into());
+        }
         Ok(())
+    }
+
+    /// The database file is the one opened and the disk has its reserve free; checked before
+    /// every submission, so a full disk refuses new runs (503) instead of failing accepted ones.
+    fn check_storage(&self) -> Result<(), ServiceError> {
+        let health = self.inner.store.health();
+        health.check_file().map_err(ServiceError::storage)?;
+        health.check_space().map_err(ServiceError::storage)
     }
 
     /// Prometheus text exposition of the service's counters and the queue.

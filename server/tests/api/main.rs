@@ -3,12 +3,15 @@
 mod auth;
 mod connections;
 mod durability;
+mod edits;
 mod experiments;
+mod faults;
 mod figures;
 mod grpc;
 mod health;
 mod helpers;
 mod hostile;
+mod reads;
 mod runs;
 mod series;
 mod validation;
