@@ -23,6 +23,7 @@ pub mod estimation;
 pub mod experiment;
 pub mod math;
 pub mod plant;
+pub mod random;
 pub mod reference;
 
 pub use error::SpecError;

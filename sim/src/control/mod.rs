@@ -14,6 +14,7 @@ pub mod mpc;
 pub mod open_loop;
 pub mod pid;
 pub mod qp;
+pub mod schedule;
 pub mod sliding_mode;
 pub mod system_id;
 

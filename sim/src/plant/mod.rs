@@ -2,7 +2,9 @@
 //! carried object, its 6-DOF dynamics and its thrusters.
 
 pub mod body;
+pub mod current;
 pub mod dynamics;
 pub mod payload;
+pub mod thruster_dynamics;
 pub mod thrusters;
 pub mod vehicle;
