@@ -1,6 +1,7 @@
 //! The experiment layer: a scenario as data, its presets, the closed-loop simulation, the trace it
 //! records, and the metrics and tables of Table 1.
 
+pub mod initial_state;
 pub mod metrics;
 pub mod presets;
 pub mod scenario;

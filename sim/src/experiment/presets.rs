@@ -7,6 +7,7 @@ use crate::control::mpc::MpcSettings;
 use crate::control::pid::PidSettings;
 use crate::control::sliding_mode::SlidingModeSettings;
 use crate::error::SpecError;
+use crate::estimation::ekf::EstimatorSpec;
 use crate::experiment::scenario::{
     ControlOptions, ControllerSpec, Evaluation, EventHandling, MetricsSettings, OpenLoopSettings,
     PayloadAction, PayloadEvent, Scenario, SimulationSettings, StabilityCriteria, ThrustSignal,
@@ -99,6 +100,10 @@ pub fn paper(controller: &str, variant: Variant) -> Result<Scenario, SpecError> 
         simulation: SimulationSettings::default(),
         stability: StabilityCriteria::default(),
         metrics: MetricsSettings::default(),
+        seed: 0,
+        sensors: Vec::new(),
+        estimator: EstimatorSpec::None,
+        initial_state: None,
     };
     if variant == Variant::Authors {
         apply_authors(&mut scenario);
@@ -113,7 +118,10 @@ fn paper_controller(name: &str) -> Result<ControllerSpec, SpecError> {
         "mf_hosmc_aw" => ControllerSpec::MfHosmc(SlidingModeSettings::paper(true)),
         "mpc" => ControllerSpec::Mpc(MpcSettings::default()),
         "ampc" => ControllerSpec::Ampc(AdaptiveMpcSettings::default()),
-        "open_loop" => ControllerSpec::OpenLoop(OpenLoopSettings { voltages: [0.0; 4] }),
+        "open_loop" => ControllerSpec::OpenLoop(OpenLoopSettings {
+            voltages: [0.0; 4],
+            schedule: None,
+        }),
         _ => {
             return Err(SpecError::new(
                 "controller",

@@ -7,8 +7,12 @@ use serde_json::Value;
 use crate::control::adaptive_mpc::AdaptiveMpcSettings;
 use crate::control::mpc::MpcSettings;
 use crate::control::pid::PidSettings;
+use crate::control::schedule::Schedule;
 use crate::control::sliding_mode::SlidingModeSettings;
 use crate::error::{SpecError, check};
+use crate::estimation::ekf::EstimatorSpec;
+use crate::estimation::sensors::{SensorSpec, validate_sensors};
+use crate::experiment::initial_state::InitialState;
 use crate::plant::payload::PayloadParams;
 use crate::plant::vehicle::{Environment, VehicleParams};
 use crate::reference::TrajectorySpec;
@@ -35,6 +39,22 @@ pub struct Scenario {
     pub simulation: SimulationSettings,
     pub stability: StabilityCriteria,
     pub metrics: MetricsSettings,
+    /// Key of every random stream of the run (sensor noise, current): same seed, same bits.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub seed: u64,
+    /// Sensors sampling the plant; none: controllers see the true state.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sensors: Vec<SensorSpec>,
+    /// State estimator feeding the controllers: `none` (the true state) or `ekf`.
+    #[serde(default, skip_serializing_if = "EstimatorSpec::is_none")]
+    pub estimator: EstimatorSpec,
+    /// State and payloads at t = 0; `null`: at rest at the origin, nothing held.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_state: Option<InitialState>,
+}
+
+fn is_zero(seed: &u64) -> bool {
+    *seed == 0
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,6 +95,9 @@ pub enum ControllerSpec {
 pub struct OpenLoopSettings {
     /// Voltage of each thruster (V), before saturation and dead-band.
     pub voltages: [f64; 4],
+    /// A time profile replacing the constant voltages; `null`: the constant `voltages`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub schedule: Option<Schedule>,
 }
 
 /// The control framework of Figure 3 around the controller.
@@ -226,7 +249,13 @@ impl ControllerSpec {
             ControllerSpec::MfHosmc(s) => s.validate(),
             ControllerSpec::Mpc(s) => s.validate(),
             ControllerSpec::Ampc(s) => s.validate(),
-            ControllerSpec::OpenLoop(s) => check::all_finite("voltages", &s.voltages),
+            ControllerSpec::OpenLoop(s) => {
+                check::all_finite("voltages", &s.voltages)?;
+                match &s.schedule {
+                    Some(schedule) => schedule.validate().map_err(|e| e.within("schedule")),
+                    None => Ok(()),
+                }
+            }
         }
     }
 }
@@ -264,6 +293,7 @@ impl Scenario {
             .validate()
             .map_err(|e| e.within("controller"))?;
         self.validate_control()?;
+        self.validate_realism()?;
         let s = &self.stability;
         check::positive("stability.max_position_error_m", s.max_position_error_m)?;
         check::positive("stability.max_yaw_error_rad", s.max_yaw_error_rad)?;
@@ -369,6 +399,36 @@ impl Scenario {
                 PayloadAction::Pickup => held.push(&e.payload),
                 PayloadAction::Release => held.retain(|n| *n != e.payload),
             }
+        }
+        Ok(())
+    }
+
+    /// Sensors, estimator and initial state (issue 12).
+    fn validate_realism(&self) -> Result<(), SpecError> {
+        let sim = &self.simulation;
+        validate_sensors(&self.sensors, sim.step_s, sim.duration_s)?;
+        self.estimator
+            .validate()
+            .map_err(|e| e.within("estimator"))?;
+        if !self.estimator.is_none() {
+            if self.sensors.is_empty() {
+                return Err(SpecError::new(
+                    "estimator",
+                    "an estimator needs at least one entry in sensors",
+                ));
+            }
+            if self.control.evaluation == Evaluation::PerStage {
+                return Err(SpecError::new(
+                    "control.evaluation",
+                    "must be zero_order_hold when an estimator runs (estimates exist at plant steps only)",
+                ));
+            }
+        }
+        if let Some(initial) = &self.initial_state {
+            let names: Vec<&str> = self.payloads.iter().map(|p| p.name.as_str()).collect();
+            initial
+                .validate(self.stability.max_tilt_rad, &names)
+                .map_err(|e| e.within("initial_state"))?;
         }
         Ok(())
     }

@@ -8,9 +8,14 @@ use nalgebra::{SVector, Vector3, Vector4, Vector6};
 use crate::control::adaptive_mpc::AdaptiveMpcController;
 use crate::control::mpc::MpcController;
 use crate::control::pid::Pid;
+use crate::control::schedule::{Schedule, ScheduledSignal};
 use crate::control::sliding_mode::SlidingMode;
 use crate::control::{ControlInput, Controller, ControllerContext, PayloadChange};
 use crate::error::SpecError;
+use crate::estimation::ekf::{
+    Covariance, Ekf, EkfModel, EstimatorSpec, STATE_NAMES, estimation_error, nees,
+};
+use crate::estimation::sensors::{Measurement, Sensor};
 use crate::experiment::metrics::{Metrics, MetricsAccumulator};
 use crate::experiment::scenario::{
     ControllerSpec, Evaluation, EventHandling, ForceTransform, PayloadAction, Scenario,
@@ -19,14 +24,18 @@ use crate::experiment::scenario::{
 use crate::experiment::trace::{Series, Trace, trace_columns};
 use crate::math::wrap_angle;
 use crate::plant::body::RigidBody;
+use crate::plant::current::CurrentProcess;
 use crate::plant::dynamics::{self, Attitude, State};
+use crate::plant::thruster_dynamics::ThrusterDynamics;
 use crate::plant::thrusters::{ThrustCommand, Thrusters};
 use crate::reference::{Reference, ReferenceSample};
 
 /// Most continuous controller states the integrator carries.
 pub const MAX_CONTROLLER_STATES: usize = 8;
-/// Plant state plus controller states, integrated together.
-type Augmented = SVector<f64, { 12 + MAX_CONTROLLER_STATES }>;
+/// Index of the first applied-thrust state (thruster dynamics) in the augmented state.
+const THRUST_STATE: usize = 12 + MAX_CONTROLLER_STATES;
+/// Plant state, controller states and the four applied thrusts, integrated together.
+type Augmented = SVector<f64, { 12 + MAX_CONTROLLER_STATES + 4 }>;
 /// Beyond this tilt T(η) of (3c) is numerically singular: the run cannot go on.
 const HARD_TILT_LIMIT_RAD: f64 = 1.55;
 /// One controller call in this many is timed for `controller_seconds_*`: reading the clock around
@@ -92,6 +101,31 @@ pub fn run_with(
 enum Actuation {
     Feedback(Box<dyn Controller>),
     Voltages(Vector4<f64>),
+    Scheduled(Schedule),
+}
+
+/// What the controller sees of the plant: the truth, or the estimator's estimate.
+#[derive(Clone, Copy)]
+struct ControlView {
+    pose: Vector6<f64>,
+    velocity: Vector6<f64>,
+    attitude: Attitude,
+    pose_rate: Vector6<f64>,
+}
+
+impl ControlView {
+    fn of(plant: &State) -> Self {
+        let pose = dynamics::pose(plant);
+        let velocity = dynamics::velocity(plant);
+        let attitude = Attitude::new(&pose);
+        let pose_rate = attitude.pose_rate(&velocity);
+        Self {
+            pose,
+            velocity,
+            attitude,
+            pose_rate,
+        }
+    }
 }
 
 /// What one evaluation of the loop produced: logged at major steps, applied at every stage.
@@ -101,7 +135,9 @@ struct LoopOutput {
     attitude: Attitude,
     reference: ReferenceSample,
     error: Vector4<f64>,
-    error_rate: Vector4<f64>,
+    /// The errors the controller saw (of the estimate when an estimator runs).
+    control_error: Vector4<f64>,
+    control_error_rate: Vector4<f64>,
     force_inertial: Vector4<f64>,
     command: ThrustCommand,
     body_force: Vector6<f64>,
@@ -129,6 +165,16 @@ struct Simulation<'a> {
     last_reference: std::cell::Cell<(f64, ReferenceSample)>,
     metrics: MetricsAccumulator,
     trace: Trace,
+    /// Steady current plus its time-varying part, advanced once per step.
+    current_process: CurrentProcess,
+    thruster_dynamics: ThrusterDynamics,
+    sensors: Vec<Sensor>,
+    delivered: Vec<Measurement>,
+    estimator: Option<Ekf>,
+    /// The estimator's view of the plant at the current major step.
+    estimate_view: Option<ControlView>,
+    estimate: Option<State>,
+    estimation: EstimationAccumulator,
 }
 
 impl<'a> Simulation<'a> {
@@ -150,7 +196,7 @@ impl<'a> Simulation<'a> {
             build_actuation(&scenario.controller, &context).map_err(|e| e.within("controller"))?;
         let controller_states = match &actuation {
             Actuation::Feedback(c) => c.continuous_state_len(),
-            Actuation::Voltages(_) => 0,
+            Actuation::Voltages(_) | Actuation::Scheduled(_) => 0,
         };
         if controller_states > MAX_CONTROLLER_STATES {
             return Err(SpecError::new(
@@ -158,10 +204,23 @@ impl<'a> Simulation<'a> {
                 "has more continuous states than the integrator carries",
             ));
         }
+        let sensors =
+            Sensor::build_all(&scenario.sensors, scenario.seed, scenario.simulation.step_s);
+        let estimator = build_estimator(scenario, &sensors);
+        let mut columns = trace_columns();
+        if estimator.is_some() {
+            columns.extend(STATE_NAMES.iter().map(|s| format!("{s}_est")));
+        }
         let period_steps = scenario.control.period_s.map_or(1, |p| {
             (p / scenario.simulation.step_s).round().max(1.0) as usize
         });
         let steps = scenario.steps();
+        let actuation = match (&scenario.controller, actuation) {
+            (ControllerSpec::OpenLoop(s), Actuation::Voltages(_)) if s.schedule.is_some() => {
+                Actuation::Scheduled(s.schedule.clone().expect("checked"))
+            }
+            (_, a) => a,
+        };
         Ok(Self {
             scenario,
             current: Vector3::from(environment.current_m_s),
@@ -179,10 +238,20 @@ impl<'a> Simulation<'a> {
             major_calls: 0,
             last_reference: std::cell::Cell::new((f64::NAN, ReferenceSample::default())),
             metrics: MetricsAccumulator::new(scenario.simulation.step_s),
-            trace: Trace::new(
-                trace_columns(),
-                steps / scenario.simulation.trace_decimation + 2,
+            trace: Trace::new(columns, steps / scenario.simulation.trace_decimation + 2),
+            current_process: CurrentProcess::new(
+                environment.current_m_s,
+                &environment.current,
+                scenario.seed,
+                scenario.simulation.step_s,
             ),
+            thruster_dynamics: scenario.vehicle.thrusters.dynamics,
+            sensors,
+            delivered: Vec::new(),
+            estimator,
+            estimate_view: None,
+            estimate: None,
+            estimation: EstimationAccumulator::default(),
         })
     }
 
@@ -191,6 +260,14 @@ impl<'a> Simulation<'a> {
         let sim = &self.scenario.simulation;
         let (dt, steps) = (sim.step_s, self.scenario.steps());
         let mut state = Augmented::zeros();
+        if let Some(initial) = &self.scenario.initial_state {
+            state.fixed_rows_mut::<12>(0).copy_from(&initial.state());
+            if !initial.payloads.is_empty() {
+                self.held = initial.payloads.clone();
+                self.rebuild_bodies();
+                self.notify_payload_change(0.0, true);
+            }
+        }
         let mut next_event = 0;
         let mut unstable_onset: Option<f64> = None;
         let mut outcome = Outcome::Completed;
@@ -224,6 +301,8 @@ impl<'a> Simulation<'a> {
                 state = self.integrate(time, dt, &state, &output);
                 self.last_body_force = output.body_force;
             }
+            self.current_process.advance();
+            self.current = self.current_process.velocity();
             while self.event_due(next_event, next_time, dt) {
                 self.apply_event(next_event, next_time, &mut state);
                 next_event += 1;
@@ -244,6 +323,9 @@ impl<'a> Simulation<'a> {
         let mut metrics = self
             .metrics
             .finish(unstable_onset, started.elapsed().as_secs_f64());
+        if self.estimator.is_some() {
+            metrics.values.extend(self.estimation.finish());
+        }
         let mut series = Vec::new();
         if let Actuation::Feedback(controller) = &self.actuation {
             let report = controller.report();
@@ -276,31 +358,14 @@ impl<'a> Simulation<'a> {
     /// Pickup or release: the plant's body changes, controllers hear of it.
     fn apply_event(&mut self, index: usize, time: f64, state: &mut Augmented) {
         let event = &self.scenario.payload_events[index];
-        let env = &self.scenario.environment;
         match event.action {
             PayloadAction::Pickup => self.held.push(event.payload.clone()),
             PayloadAction::Release => self.held.retain(|n| *n != event.payload),
         }
-        self.body = self
-            .held
-            .iter()
-            .fold(self.nominal_body.clone(), |body, name| {
-                let payload = self
-                    .scenario
-                    .payloads
-                    .iter()
-                    .find(|p| &p.name == name)
-                    .expect("validated name");
-                body.with_payload(&payload.contribution(env), env)
-            });
+        self.rebuild_bodies();
         let restart = self.scenario.simulation.event_handling == EventHandling::Restart;
+        self.notify_payload_change(time, event.action == PayloadAction::Pickup);
         if let Actuation::Feedback(controller) = &mut self.actuation {
-            controller.on_payload_change(&PayloadChange {
-                time,
-                body: &self.body,
-                nominal_body: &self.nominal_body,
-                pickup: event.action == PayloadAction::Pickup,
-            });
             if self.scenario.control.reset_on_payload_event || restart {
                 controller.reset();
                 for i in 0..self.controller_states {
@@ -311,39 +376,115 @@ impl<'a> Simulation<'a> {
         }
     }
 
-    /// The evaluation at the start of step `k`, which is logged.
+    /// The plant's body (and a payload-aware estimator's model) with the payloads now held.
+    fn rebuild_bodies(&mut self) {
+        let env = &self.scenario.environment;
+        let with_held = |nominal: &RigidBody| {
+            self.held.iter().fold(nominal.clone(), |body, name| {
+                let payload = self
+                    .scenario
+                    .payloads
+                    .iter()
+                    .find(|p| &p.name == name)
+                    .expect("validated name");
+                body.with_payload(&payload.contribution(env), env)
+            })
+        };
+        self.body = with_held(&self.nominal_body);
+        if let (Some(ekf), EstimatorSpec::Ekf(settings)) =
+            (&mut self.estimator, &self.scenario.estimator)
+            && settings.payload_aware
+        {
+            let vehicle = settings.vehicle.as_ref().unwrap_or(&self.scenario.vehicle);
+            ekf.set_body(with_held(&RigidBody::vehicle(vehicle, env)));
+        }
+    }
+
+    fn notify_payload_change(&mut self, time: f64, pickup: bool) {
+        if let Actuation::Feedback(controller) = &mut self.actuation {
+            controller.on_payload_change(&PayloadChange {
+                time,
+                body: &self.body,
+                nominal_body: &self.nominal_body,
+                pickup,
+            });
+        }
+    }
+
+    /// The evaluation at the start of step `k`, which is logged. Sensors sample the truth first, the
+    /// estimator fuses what they deliver, the controller acts on its estimate, and the estimator
+    /// predicts the next step with the thrust commanded.
     fn major_step(&mut self, k: usize, time: f64, state: &Augmented) -> LoopOutput {
         let update = k.is_multiple_of(self.period_steps);
-        self.evaluate(0, time, state, update)
+        let plant: State = state.fixed_rows::<12>(0).into_owned();
+        if !self.sensors.is_empty() {
+            self.delivered.clear();
+            for sensor in &mut self.sensors {
+                sensor.sample(k, &plant);
+                sensor.deliver(k, &mut self.delivered);
+            }
+        }
+        if let Some(ekf) = &mut self.estimator {
+            ekf.correct(&self.delivered);
+            let estimate = *ekf.estimate();
+            self.estimation.record(&plant, &estimate, ekf.covariance());
+            self.estimate = Some(estimate);
+            self.estimate_view = Some(ControlView::of(&estimate));
+        }
+        let output = self.evaluate(0, time, state, update);
+        if let Some(ekf) = &mut self.estimator {
+            ekf.predict(&output.command.thrust);
+        }
+        output
+    }
+
+    /// The thrust the motors give at `x`: the commanded one, or the plant's thrust state.
+    fn applied_thrust(&self, x: &Augmented, command: &ThrustCommand) -> Vector4<f64> {
+        if self.thruster_dynamics.is_none() {
+            command.thrust
+        } else {
+            x.fixed_rows::<4>(THRUST_STATE).into_owned()
+        }
     }
 
     /// One pass through the loop at (time, state). `update`: run the controller (else hold its force).
     fn evaluate(&mut self, stage: usize, time: f64, state: &Augmented, update: bool) -> LoopOutput {
         let plant: State = state.fixed_rows::<12>(0).into_owned();
-        let pose = dynamics::pose(&plant);
-        let velocity = dynamics::velocity(&plant);
-        let attitude = Attitude::new(&pose);
-        let pose_rate = attitude.pose_rate(&velocity);
+        let truth = ControlView::of(&plant);
+        let attitude = truth.attitude;
+        let seen = match (stage, &self.estimate_view) {
+            (0, Some(view)) => *view,
+            _ => truth,
+        };
         if stage == 0 {
+            if !self.thruster_dynamics.is_none() {
+                let applied = state.fixed_rows::<4>(THRUST_STATE).into_owned();
+                self.last_body_force = self.thrusters.generalised_force(&applied);
+            }
             self.applied_force_inertial = inertial_force(
                 self.scenario.control.force_transform,
-                &attitude,
+                &seen.attitude,
                 &self.last_body_force,
             );
         }
         let reference = self.reference_at(time);
-        let (error, error_rate) = tracking_error(&reference, &pose, &pose_rate);
+        let (error, error_rate) = tracking_error(&reference, &truth.pose, &truth.pose_rate);
+        let (control_error, control_error_rate) = if self.estimate_view.is_some() {
+            tracking_error(&reference, &seen.pose, &seen.pose_rate)
+        } else {
+            (error, error_rate)
+        };
         let force_inertial = match &mut self.actuation {
-            Actuation::Voltages(_) => Vector4::zeros(),
+            Actuation::Voltages(_) | Actuation::Scheduled(_) => Vector4::zeros(),
             Actuation::Feedback(controller) if update => {
                 let input = ControlInput {
                     time,
-                    pose: &pose,
-                    velocity: &velocity,
-                    pose_rate,
+                    pose: &seen.pose,
+                    velocity: &seen.velocity,
+                    pose_rate: seen.pose_rate,
                     reference,
-                    error,
-                    error_rate,
+                    error: control_error,
+                    error_rate: control_error_rate,
                     trajectory: self.reference.as_ref(),
                     applied_force_inertial: self.applied_force_inertial,
                     plant_step: self.scenario.simulation.step_s,
@@ -371,18 +512,22 @@ impl<'a> Simulation<'a> {
         };
         let command = match &self.actuation {
             Actuation::Voltages(v) => self.voltage_command(v),
+            Actuation::Scheduled(s) => self.scheduled_command(s, time),
             Actuation::Feedback(_) => self.thrusters.command(&body_force_4dof(
                 self.scenario.control.force_transform,
-                &attitude,
+                &seen.attitude,
                 &force_inertial,
             )),
         };
-        let body_force = self.thrusters.generalised_force(&command.thrust);
+        let body_force = self
+            .thrusters
+            .generalised_force(&self.applied_thrust(state, &command));
         LoopOutput {
             attitude,
             reference,
             error,
-            error_rate,
+            control_error,
+            control_error_rate,
             force_inertial,
             command,
             body_force,
@@ -397,6 +542,33 @@ impl<'a> Simulation<'a> {
         let sample = self.reference.sample(time);
         self.last_reference.set((time, sample));
         sample
+    }
+
+    fn scheduled_command(&self, schedule: &Schedule, time: f64) -> ThrustCommand {
+        let values = schedule.at(time);
+        match schedule.signal {
+            ScheduledSignal::Voltage => self.voltage_command(&values),
+            ScheduledSignal::Thrust => {
+                let limit = self.thrusters.params.voltage_limit_v;
+                let thrust = Vector4::from_fn(|i, _| {
+                    let (lo, hi) = (
+                        self.thrusters.thrust_at(i, -limit),
+                        self.thrusters.thrust_at(i, limit),
+                    );
+                    values[i].clamp(lo, hi)
+                });
+                ThrustCommand {
+                    desired_thrust: values,
+                    voltage: Vector4::from_fn(|i, _| {
+                        self.thrusters
+                            .voltage_for(i, thrust[i])
+                            .clamp(-limit, limit)
+                    }),
+                    thrust,
+                    saturated: std::array::from_fn(|i| thrust[i] != values[i]),
+                }
+            }
+        }
     }
 
     fn voltage_command(&self, voltages: &Vector4<f64>) -> ThrustCommand {
@@ -458,23 +630,48 @@ impl<'a> Simulation<'a> {
         } else {
             Attitude::new(&dynamics::pose(&plant))
         };
+        let mut d = Augmented::zeros();
+        let body_force = if self.thruster_dynamics.is_none() {
+            output.body_force
+        } else {
+            let applied = x.fixed_rows::<4>(THRUST_STATE).into_owned();
+            let rate = self.thruster_dynamics.thrust_rate(
+                &output.command.thrust,
+                &applied,
+                self.scenario.simulation.step_s,
+            );
+            d.fixed_rows_mut::<4>(THRUST_STATE).copy_from(&rate);
+            self.thrusters.generalised_force(&applied)
+        };
         let plant_rate = dynamics::state_derivative_at(
             &self.body,
             &self.current,
             &plant,
-            &output.body_force,
+            &body_force,
             &attitude,
         );
-        let mut d = Augmented::zeros();
         d.fixed_rows_mut::<12>(0).copy_from(&plant_rate);
         if let Actuation::Feedback(controller) = &self.actuation {
             let n = self.controller_states;
             if n > 0 {
-                let pose = dynamics::pose(&plant);
-                let velocity = dynamics::velocity(&plant);
-                let pose_rate = attitude.pose_rate(&velocity);
+                // With an estimator the controller's states integrate what it saw at the step start.
+                let (pose, velocity, pose_rate) = match &self.estimate_view {
+                    Some(v) => (v.pose, v.velocity, v.pose_rate),
+                    None => {
+                        let velocity = dynamics::velocity(&plant);
+                        (
+                            dynamics::pose(&plant),
+                            velocity,
+                            attitude.pose_rate(&velocity),
+                        )
+                    }
+                };
                 let (reference, error, error_rate) = if at_this_point {
-                    (output.reference, output.error, output.error_rate)
+                    (
+                        output.reference,
+                        output.control_error,
+                        output.control_error_rate,
+                    )
                 } else {
                     let reference = self.reference_at(time);
                     let (error, error_rate) = tracking_error(&reference, &pose, &pose_rate);
@@ -506,8 +703,9 @@ impl<'a> Simulation<'a> {
 
     fn record(&mut self, k: usize, time: f64, state: &Augmented, output: &LoopOutput, last: bool) {
         let c = &output.command;
+        let applied = self.applied_thrust(state, c);
         let thrust_signal = match self.scenario.metrics.thrust_signal {
-            ThrustSignal::Applied => c.thrust,
+            ThrustSignal::Applied => applied,
             ThrustSignal::Desired => match &self.scenario.metrics.desired_thrust_limits_n {
                 Some(limits) => {
                     Vector4::from_fn(|i, _| c.desired_thrust[i].clamp(limits[i][0], limits[i][1]))
@@ -526,7 +724,7 @@ impl<'a> Simulation<'a> {
             return;
         }
         let r = &output.reference;
-        let mut row = [0.0; 46];
+        let mut row = [0.0; 42 + 12];
         row[0] = time;
         row[1..13].copy_from_slice(&state.as_slice()[0..12]);
         row[13..17].copy_from_slice(r.position.as_slice());
@@ -534,10 +732,16 @@ impl<'a> Simulation<'a> {
         row[21..25].copy_from_slice(output.error.as_slice());
         row[25..29].copy_from_slice(output.force_inertial.as_slice());
         row[29..33].copy_from_slice(c.desired_thrust.as_slice());
-        row[33..37].copy_from_slice(c.thrust.as_slice());
+        row[33..37].copy_from_slice(applied.as_slice());
         row[37..41].copy_from_slice(c.voltage.as_slice());
         row[41] = self.held.len() as f64;
-        self.trace.push(&row[..42]);
+        match &self.estimate {
+            Some(estimate) => {
+                row[42..54].copy_from_slice(estimate.as_slice());
+                self.trace.push(&row);
+            }
+            None => self.trace.push(&row[..42]),
+        }
     }
 
     /// The first time a stability criterion is broken, if now.
@@ -630,6 +834,62 @@ fn build_actuation(
         }
         ControllerSpec::OpenLoop(s) => Actuation::Voltages(Vector4::from(s.voltages)),
     })
+}
+
+/// The scenario's estimator, starting from the true initial state.
+fn build_estimator(scenario: &Scenario, sensors: &[Sensor]) -> Option<Ekf> {
+    let EstimatorSpec::Ekf(settings) = &scenario.estimator else {
+        return None;
+    };
+    let env = &scenario.environment;
+    let vehicle = settings.vehicle.as_ref().unwrap_or(&scenario.vehicle);
+    let model = EkfModel {
+        body: RigidBody::vehicle(vehicle, env),
+        thrusters: Thrusters::new(&vehicle.thrusters),
+        current: Vector3::from(env.current_m_s),
+    };
+    let initial = scenario
+        .initial_state
+        .as_ref()
+        .map_or_else(State::zeros, |s| s.state());
+    let max_delay = sensors.iter().map(Sensor::delay_steps).max().unwrap_or(0);
+    Some(Ekf::new(
+        settings,
+        model,
+        initial,
+        scenario.simulation.step_s,
+        max_delay,
+    ))
+}
+
+/// RMS estimation error per state and mean NEES, over every major step.
+#[derive(Default)]
+struct EstimationAccumulator {
+    samples: usize,
+    error_squares: [f64; 12],
+    nees_sum: f64,
+}
+
+impl EstimationAccumulator {
+    fn record(&mut self, truth: &State, estimate: &State, covariance: &Covariance) {
+        let e = estimation_error(truth, estimate);
+        self.samples += 1;
+        for i in 0..12 {
+            self.error_squares[i] += e[i] * e[i];
+        }
+        self.nees_sum += nees(&e, covariance);
+    }
+
+    fn finish(&self) -> Vec<(String, f64)> {
+        let n = self.samples.max(1) as f64;
+        let mut values: Vec<(String, f64)> = STATE_NAMES
+            .iter()
+            .zip(self.error_squares)
+            .map(|(name, sq)| (format!("rmse_est_{name}"), (sq / n).sqrt()))
+            .collect();
+        values.push(("nees_mean".into(), self.nees_sum / n));
+        values
+    }
 }
 
 #[cfg(test)]

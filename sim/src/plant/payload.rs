@@ -19,6 +19,27 @@ pub struct PayloadParams {
     /// Position of the object's centres of gravity and buoyancy in the body frame (m), eq. (39a).
     pub position_m: [f64; 3],
     pub shape: PayloadShape,
+    /// Rotational block of the object's added-mass and damping matrices, eq. (16): `z_squared`
+    /// (k·z²·I, as printed) or `point_mass` (−k·S(r)², a point at r with all three offsets).
+    #[serde(default, skip_serializing_if = "RotationalBlock::is_printed")]
+    pub rotational_block: RotationalBlock,
+}
+
+/// The rotational 3×3 block of eq. (16)'s point-object matrices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum RotationalBlock {
+    /// k·z_g,2²·I, as (16a)-(16b) print it.
+    #[default]
+    ZSquared,
+    /// −k·S(r)² = k·(|r|²I − rrᵀ): the physical point-mass block.
+    PointMass,
+}
+
+impl RotationalBlock {
+    pub fn is_printed(&self) -> bool {
+        *self == RotationalBlock::ZSquared
+    }
 }
 
 /// What the object is. Spheres follow eqs. (15)-(16); anything else is given by its numbers.
@@ -125,6 +146,7 @@ impl PayloadParams {
             name: "sphere".into(),
             position_m: [0.0, 0.0, 0.5],
             shape: PayloadShape::Sphere(SphereParams::paper()),
+            rotational_block: RotationalBlock::ZSquared,
         }
     }
 
@@ -212,8 +234,8 @@ impl PayloadParams {
                 &position,
                 transfer,
             ),
-            added_mass: point_mass_matrix(added, &position),
-            linear_damping: point_mass_matrix(damping, &position),
+            added_mass: point_object_matrix(added, &position, self.rotational_block),
+            linear_damping: point_object_matrix(damping, &position, self.rotational_block),
         }
     }
 }
@@ -259,9 +281,42 @@ pub fn point_mass_matrix(k: f64, r: &Vector3<f64>) -> Matrix6<f64> {
     m
 }
 
+/// [`point_mass_matrix`] with the chosen rotational block of eq. (16).
+pub fn point_object_matrix(k: f64, r: &Vector3<f64>, block: RotationalBlock) -> Matrix6<f64> {
+    let mut m = point_mass_matrix(k, r);
+    if block == RotationalBlock::PointMass {
+        let s = skew(r);
+        m.fixed_view_mut::<3, 3>(3, 3).copy_from(&(-k * s * s));
+    }
+    m
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_point_mass_block_equals_the_printed_one_on_the_vertical_axis_only() {
+        let r = Vector3::new(0.2, -0.1, 0.5);
+        let printed = point_object_matrix(3.0, &r, RotationalBlock::ZSquared);
+        let point = point_object_matrix(3.0, &r, RotationalBlock::PointMass);
+        // −k·S(r)² = k·(|r|²I − rrᵀ), computed independently.
+        let expected = (Matrix3::identity() * r.norm_squared() - r * r.transpose()) * 3.0;
+        assert!((point.fixed_view::<3, 3>(3, 3) - expected).norm() < 1e-12);
+        assert_eq!(
+            printed.fixed_view::<3, 3>(0, 0),
+            point.fixed_view::<3, 3>(0, 0)
+        );
+        // For r on the z axis both blocks agree in roll and pitch (k·z²) but the point mass has no yaw term.
+        let z = Vector3::new(0.0, 0.0, 0.5);
+        let (a, b) = (
+            point_object_matrix(2.0, &z, RotationalBlock::ZSquared),
+            point_object_matrix(2.0, &z, RotationalBlock::PointMass),
+        );
+        assert_eq!(a[(3, 3)], b[(3, 3)]);
+        assert_eq!(b[(5, 5)], 0.0);
+        assert_eq!(a[(5, 5)], 0.5);
+    }
 
     fn paper() -> PayloadContribution {
         PayloadParams::paper_sphere().contribution(&Environment::default())

@@ -5,6 +5,7 @@ use nalgebra::{Matrix4, SMatrix, Vector4, Vector6};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{SpecError, check};
+pub use crate::plant::thruster_dynamics::ThrusterDynamics;
 
 /// Number of thrusters n_p of the Kaxan.
 pub const THRUSTERS: usize = 4;
@@ -25,6 +26,9 @@ pub struct ThrusterParams {
     pub dead_band_v: f64,
     /// Which inverse the controller uses.
     pub inverse: InverseMode,
+    /// How the applied thrust follows f(V): instantly (the paper), lagged and/or rate-limited.
+    #[serde(default, skip_serializing_if = "ThrusterDynamics::is_none")]
+    pub dynamics: ThrusterDynamics,
 }
 
 /// V = gain·|f|^exponent + offset, one branch of eqs. (38j)-(38k).
@@ -99,6 +103,7 @@ impl ThrusterParams {
             voltage_limit_v: 5.0,
             dead_band_v: 0.5,
             inverse: InverseMode::PrintedFit,
+            dynamics: ThrusterDynamics::None,
         }
     }
 
@@ -118,6 +123,7 @@ impl ThrusterParams {
             }
         }
         check::positive("voltage_limit_v", self.voltage_limit_v)?;
+        self.dynamics.validate().map_err(|e| e.within("dynamics"))?;
         check::non_negative("dead_band_v", self.dead_band_v)?;
         if self.dead_band_v >= self.voltage_limit_v {
             return Err(SpecError::new(

@@ -3,6 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{SpecError, check};
+use crate::plant::current::CurrentModel;
 use crate::plant::thrusters::ThrusterParams;
 
 /// Physical parameters of the bare vehicle (label 1 in Section 2.2), body frame NED.
@@ -71,6 +72,9 @@ pub struct Environment {
     pub gravity_m_s2: f64,
     /// Steady irrotational current η̇_c (m/s, inertial NED), eq. (4). The paper runs without one.
     pub current_m_s: [f64; 3],
+    /// A time-varying current added to `current_m_s`: `steady` (none, the paper) or `gauss_markov`.
+    #[serde(default, skip_serializing_if = "CurrentModel::is_steady")]
+    pub current: CurrentModel,
 }
 
 impl Default for Environment {
@@ -79,6 +83,7 @@ impl Default for Environment {
             water_density_kg_m3: 1024.0,
             gravity_m_s2: 9.81,
             current_m_s: [0.0; 3],
+            current: CurrentModel::Steady,
         }
     }
 }
@@ -87,6 +92,7 @@ impl Environment {
     pub fn validate(&self) -> Result<(), SpecError> {
         check::positive("water_density_kg_m3", self.water_density_kg_m3)?;
         check::non_negative("gravity_m_s2", self.gravity_m_s2)?;
-        check::all_finite("current_m_s", &self.current_m_s)
+        check::all_finite("current_m_s", &self.current_m_s)?;
+        self.current.validate().map_err(|e| e.within("current"))
     }
 }
