@@ -21,7 +21,7 @@ struct Cli {
 enum Command {
     /// Print a preset scenario as JSON, every parameter resolved.
     Preset {
-        /// Preset name.
+        /// paper | paper-noise (the paper's run with sensors, an EKF and lagging thrusters)
         #[arg(default_value = "paper")]
         name: String,
         /// pid | mf_hosmc | mf_hosmc_aw | mpc | ampc | open_loop

@@ -3,7 +3,8 @@
 //! commanded, through the filter's own copy of the vehicle parameters and thruster layout.
 //! Measurements arrive asynchronously from any set of sensors, at their own rates and late by their
 //! latencies: a late sample is applied at the step it was taken and the filter replays the steps
-//! since (mean re-integrated, covariance through the stored transition matrices). Covariance
+//! since through the stored transition matrices (covariance exactly, the mean's correction to first
+//! order), re-applying the samples fused meanwhile. Covariance
 //! updates are in Joseph form, one scalar channel at a time (the sensor noise is diagonal), and the
 //! covariance is re-symmetrised, so it stays symmetric positive definite.
 
@@ -65,6 +66,9 @@ pub struct EkfSettings {
     pub process_noise: [f64; 12],
     /// Initial standard deviation per state (the initial estimate is the true initial state).
     pub initial_std: [f64; 12],
+    /// How often the transition matrix Φ is re-linearised (s); between, the last Φ propagates the
+    /// covariance (the mean is always integrated by RK4 on the full model).
+    pub linearisation_period_s: f64,
 }
 
 impl Default for EkfSettings {
@@ -82,6 +86,7 @@ impl Default for EkfSettings {
             initial_std: [
                 0.1, 0.1, 0.1, 0.02, 0.02, 0.05, 0.05, 0.05, 0.05, 0.02, 0.02, 0.02,
             ],
+            linearisation_period_s: 0.1,
         }
     }
 }
@@ -100,7 +105,12 @@ impl EkfSettings {
         for (i, s) in self.initial_std.iter().enumerate() {
             check::in_range(&format!("initial_std[{i}]"), *s, 1e-9, 1e3)?;
         }
-        Ok(())
+        check::in_range(
+            "linearisation_period_s",
+            self.linearisation_period_s,
+            0.0,
+            10.0,
+        )
     }
 }
 
@@ -118,9 +128,11 @@ struct StepRecord {
     step: usize,
     prior_x: State,
     prior_p: Covariance,
+    /// The estimate after this step's samples, from which the next prior was integrated.
+    posterior_x: State,
     measurements: Vec<Measurement>,
-    body_force: Vector6<f64>,
-    transition: Covariance,
+    /// Id of the transition matrix Φ this step was propagated with (see `Ekf::transitions`).
+    transition: usize,
     body: usize,
 }
 
@@ -138,6 +150,12 @@ pub struct Ekf {
     p: Covariance,
     history: VecDeque<StepRecord>,
     history_len: usize,
+    /// Re-linearise every this many predictions; the last Φ and the predictions since it.
+    linearise_every: usize,
+    last_transition: Option<(Covariance, usize)>,
+    /// Transition matrices still referenced by the history, the first with id `first_transition`.
+    transitions: VecDeque<Covariance>,
+    first_transition: usize,
     /// Late samples older than the history (dropped).
     pub dropped_late: usize,
 }
@@ -165,6 +183,10 @@ impl Ekf {
             p,
             history: VecDeque::new(),
             history_len: max_delay_steps + 2,
+            linearise_every: (settings.linearisation_period_s / step_s).round().max(1.0) as usize,
+            last_transition: None,
+            transitions: VecDeque::new(),
+            first_transition: 0,
             dropped_late: 0,
         };
         ekf.open_step(0);
@@ -182,6 +204,7 @@ impl Ekf {
     /// The filter's model changes (a payload event it knows of), from the current step on.
     pub fn set_body(&mut self, body: RigidBody) {
         self.bodies.push(body);
+        self.last_transition = None;
         if let Some(last) = self.history.back_mut() {
             last.body = self.bodies.len() - 1;
         }
@@ -192,13 +215,18 @@ impl Ekf {
             step,
             prior_x: self.x,
             prior_p: self.p,
+            posterior_x: self.x,
             measurements: Vec::new(),
-            body_force: Vector6::zeros(),
-            transition: Covariance::identity(),
+            transition: usize::MAX,
             body: self.bodies.len() - 1,
         });
         while self.history.len() > self.history_len {
             self.history.pop_front();
+        }
+        let oldest = self.history.front().map_or(usize::MAX, |r| r.transition);
+        while self.first_transition < oldest && !self.transitions.is_empty() {
+            self.transitions.pop_front();
+            self.first_transition += 1;
         }
     }
 
@@ -230,6 +258,7 @@ impl Ekf {
     fn replay(&mut self, from: usize) {
         let (mut x, mut p) = (self.history[from].prior_x, self.history[from].prior_p);
         let last = self.history.len() - 1;
+        let process = self.process_noise_step();
         for i in from..=last {
             let record = &mut self.history[i];
             record.prior_x = x;
@@ -238,9 +267,13 @@ impl Ekf {
                 update(&mut x, &mut p, m);
             }
             if i < last {
-                let (force, phi, body) = (record.body_force, record.transition, record.body);
-                x = self.propagate_mean(&x, &force, &self.bodies[body]);
-                p = phi * p * phi.transpose() + self.process_noise_step();
+                // The correction of this step's posterior carries to the next prior through Φ
+                // (first order, as the covariance does).
+                let correction = x - record.posterior_x;
+                record.posterior_x = x;
+                let phi = &self.transitions[record.transition - self.first_transition];
+                x = self.history[i + 1].prior_x + phi * correction;
+                p = propagate_covariance(&p, phi, &process);
                 symmetrise(&mut p);
             }
         }
@@ -264,13 +297,26 @@ impl Ekf {
         let force = self.thrusters.generalised_force(&thrust);
         let body_index = self.history.back().map_or(0, |r| r.body);
         let body = &self.bodies[body_index];
-        let phi = self.transition(&self.x, &force, body);
+        let phi = match self.last_transition {
+            Some((phi, age)) if age < self.linearise_every => {
+                self.last_transition = Some((phi, age + 1));
+                phi
+            }
+            _ => {
+                let phi = self.transition(&self.x, &force, body);
+                self.last_transition = Some((phi, 1));
+                self.transitions.push_back(phi);
+                phi
+            }
+        };
+        let transition_id = self.first_transition + self.transitions.len() - 1;
         let x = self.propagate_mean(&self.x, &force, body);
-        let mut p = phi * self.p * phi.transpose() + self.process_noise_step();
+        let mut p = propagate_covariance(&self.p, &phi, &self.process_noise_step());
         symmetrise(&mut p);
+        let posterior = self.x;
         let step = if let Some(record) = self.history.back_mut() {
-            record.body_force = force;
-            record.transition = phi;
+            record.posterior_x = posterior;
+            record.transition = transition_id;
             record.step + 1
         } else {
             0
@@ -332,15 +378,26 @@ fn update(x: &mut State, p: &mut Covariance, m: &Measurement) {
         if m.kind.is_angle(c) {
             innovation = wrap_angle(innovation);
         }
-        let gain: SVector<f64, 12> = p.column(s) / innovation_var;
+        let column: SVector<f64, 12> = p.column(s).into_owned();
+        let gain = column / innovation_var;
         *x += gain * innovation;
-        let mut a = Covariance::identity();
-        for i in 0..12 {
-            a[(i, s)] -= gain[i];
+        // Joseph form (I − K·e_sᵀ)·P·(I − K·e_sᵀ)ᵀ + r·K·Kᵀ, expanded for a scalar channel:
+        // P − K·P_sᵀ − P_s·Kᵀ + (P_ss + r)·K·Kᵀ, in O(n²) and symmetric term by term.
+        for j in 0..12 {
+            for i in 0..12 {
+                p[(i, j)] +=
+                    innovation_var * gain[i] * gain[j] - gain[i] * column[j] - column[i] * gain[j];
+            }
         }
-        *p = a * *p * a.transpose() + gain * gain.transpose() * r;
-        symmetrise(p);
     }
+}
+
+/// P' = P + G·P + (G·P)ᵀ + Q_d with G = Φ − I: ΦPΦᵀ + Q_d without its O(Δt²) term G·P·Gᵀ, one
+/// matrix product instead of two (the covariance integrated by Euler at the plant rate, with the
+/// second-order Φ; |λΔt| < 0.1 for the Kaxan, far inside its stability bound).
+fn propagate_covariance(p: &Covariance, phi: &Covariance, process: &Covariance) -> Covariance {
+    let gp = (phi - Covariance::identity()) * p;
+    p + gp + gp.transpose() + process
 }
 
 fn symmetrise(p: &mut Covariance) {

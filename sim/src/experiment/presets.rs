@@ -7,12 +7,14 @@ use crate::control::mpc::MpcSettings;
 use crate::control::pid::PidSettings;
 use crate::control::sliding_mode::SlidingModeSettings;
 use crate::error::SpecError;
-use crate::estimation::ekf::EstimatorSpec;
+use crate::estimation::ekf::{EkfSettings, EstimatorSpec};
+use crate::estimation::sensors::SensorSpec;
 use crate::experiment::scenario::{
     ControlOptions, ControllerSpec, Evaluation, EventHandling, MetricsSettings, OpenLoopSettings,
     PayloadAction, PayloadEvent, Scenario, SimulationSettings, StabilityCriteria, ThrustSignal,
 };
 use crate::plant::payload::{InertiaTransfer, PayloadParams, PayloadShape};
+use crate::plant::thruster_dynamics::ThrusterDynamics;
 use crate::plant::thrusters::cubic;
 use crate::plant::vehicle::{Environment, VehicleParams};
 use crate::reference::TrajectorySpec;
@@ -20,7 +22,12 @@ use crate::reference::TrajectorySpec;
 /// Controllers of Table 1, in its column order.
 pub const PAPER_CONTROLLERS: [&str; 5] = ["pid", "mf_hosmc", "mf_hosmc_aw", "mpc", "ampc"];
 /// Preset names.
-pub const PRESETS: [&str; 1] = ["paper"];
+pub const PRESETS: [&str; 2] = ["paper", "paper-noise"];
+/// Seed of the `paper-noise` preset (the paper's year of submission and its month, 2016-11).
+pub const PAPER_NOISE_SEED: u64 = 201_611;
+/// Thruster time constant of the `paper-noise` preset (s): the order of a small electric thruster's
+/// rotor spin-up (Yoerger, Cooke & Slotine 1990); the T200 datasheet gives none. See docs/MODEL.md.
+pub const PAPER_NOISE_THRUSTER_TAU_S: f64 = 0.2;
 /// Variants of the paper preset.
 pub const VARIANTS: [&str; 2] = ["text", "authors"];
 
@@ -58,6 +65,7 @@ pub fn preset(
     let variant = Variant::parse(variant)?;
     match name {
         "paper" => paper(controller.unwrap_or("pid"), variant),
+        "paper-noise" => paper_noise(controller.unwrap_or("pid"), variant),
         _ => Err(SpecError::new(
             "preset",
             format!("unknown preset; known: {}", PRESETS.join(", ")),
@@ -67,7 +75,7 @@ pub fn preset(
 
 /// A suite of runs labelled by controller: `paper` is Table 1's five columns.
 pub fn suite(name: &str, variant: Option<&str>) -> Result<Vec<(String, Scenario)>, SpecError> {
-    if name != "paper" {
+    if !PRESETS.contains(&name) {
         return Err(SpecError::new(
             "preset",
             format!("unknown preset; known: {}", PRESETS.join(", ")),
@@ -109,6 +117,28 @@ pub fn paper(controller: &str, variant: Variant) -> Result<Scenario, SpecError> 
         apply_authors(&mut scenario);
     }
     Ok(scenario)
+}
+
+/// The paper's run on an "actual ROV" (issue 12): the realistic sensor suite of
+/// [`SensorSpec::suite`], the EKF with its default tuning and its own copy of the thruster lag,
+/// first-order thrusters with τ = [`PAPER_NOISE_THRUSTER_TAU_S`], and seed [`PAPER_NOISE_SEED`].
+pub fn paper_noise(controller: &str, variant: Variant) -> Result<Scenario, SpecError> {
+    let mut s = paper(controller, variant)?;
+    if s.control.evaluation == Evaluation::PerStage {
+        // An estimate exists at plant steps only.
+        s.control.evaluation = Evaluation::ZeroOrderHold;
+    }
+    let tau = PAPER_NOISE_THRUSTER_TAU_S;
+    s.vehicle.thrusters.dynamics = ThrusterDynamics::FirstOrder {
+        time_constant_s: tau,
+    };
+    s.seed = PAPER_NOISE_SEED;
+    s.sensors = SensorSpec::suite();
+    s.estimator = EstimatorSpec::Ekf(EkfSettings {
+        thruster_time_constant_s: Some(tau),
+        ..EkfSettings::default()
+    });
+    Ok(s)
 }
 
 fn paper_controller(name: &str) -> Result<ControllerSpec, SpecError> {
@@ -187,14 +217,35 @@ mod tests {
 
     #[test]
     fn every_paper_preset_is_valid_and_round_trips_through_json() {
-        for variant in VARIANTS {
-            for c in PAPER_CONTROLLERS.iter().chain(&["open_loop"]) {
-                let s = preset("paper", Some(c), Some(variant)).unwrap();
-                s.validate().unwrap();
-                let json = serde_json::to_string(&s).unwrap();
-                assert_eq!(crate::parse_scenario(&json).unwrap(), s, "{c} {variant}");
+        for name in PRESETS {
+            for variant in VARIANTS {
+                for c in PAPER_CONTROLLERS.iter().chain(&["open_loop"]) {
+                    let s = preset(name, Some(c), Some(variant)).unwrap();
+                    s.validate().unwrap();
+                    let json = serde_json::to_string(&s).unwrap();
+                    assert_eq!(
+                        crate::parse_scenario(&json).unwrap(),
+                        s,
+                        "{name} {c} {variant}"
+                    );
+                }
             }
         }
+    }
+
+    #[test]
+    fn the_paper_preset_json_has_none_of_the_realism_fields() {
+        let json = serde_json::to_value(preset("paper", Some("pid"), None).unwrap()).unwrap();
+        for field in ["seed", "sensors", "estimator", "initial_state"] {
+            assert!(json.get(field).is_none(), "{field}");
+        }
+        assert!(json["vehicle"]["thrusters"].get("dynamics").is_none());
+        assert!(json["environment"].get("current").is_none());
+        let noisy =
+            serde_json::to_value(preset("paper-noise", Some("pid"), None).unwrap()).unwrap();
+        assert_eq!(noisy["seed"], PAPER_NOISE_SEED);
+        assert_eq!(noisy["estimator"]["type"], "ekf");
+        assert_eq!(noisy["sensors"].as_array().unwrap().len(), 5);
     }
 
     #[test]

@@ -810,7 +810,11 @@ struct EstimationAccumulator {
     samples: usize,
     error_squares: [f64; 12],
     nees_sum: f64,
+    nees_samples: usize,
 }
+
+/// The mean NEES samples every this many plant steps.
+const NEES_EVERY: usize = 10;
 
 impl EstimationAccumulator {
     fn record(&mut self, truth: &State, estimate: &State, covariance: &Covariance) {
@@ -819,7 +823,11 @@ impl EstimationAccumulator {
         for i in 0..12 {
             self.error_squares[i] += e[i] * e[i];
         }
-        self.nees_sum += nees(&e, covariance);
+        // NEES needs a Cholesky factorisation: every NEES_EVERY-th step is enough for a mean.
+        if (self.samples - 1).is_multiple_of(NEES_EVERY) {
+            self.nees_sum += nees(&e, covariance);
+            self.nees_samples += 1;
+        }
     }
 
     fn finish(&self) -> Vec<(String, f64)> {
@@ -829,7 +837,10 @@ impl EstimationAccumulator {
             .zip(self.error_squares)
             .map(|(name, sq)| (format!("rmse_est_{name}"), (sq / n).sqrt()))
             .collect();
-        values.push(("nees_mean".into(), self.nees_sum / n));
+        values.push((
+            "nees_mean".into(),
+            self.nees_sum / self.nees_samples.max(1) as f64,
+        ));
         values
     }
 }
