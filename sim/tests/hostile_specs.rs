@@ -5,8 +5,16 @@
 
 use proptest::prelude::*;
 use proptest::test_runner::{Config, TestRunner};
+use rovlab_sim::control::schedule::{Interpolation, Schedule, SchedulePoint, ScheduledSignal};
+use rovlab_sim::estimation::ekf::EstimatorSpec;
+use rovlab_sim::estimation::sensors::Outage;
+use rovlab_sim::experiment::initial_state::InitialState;
 use rovlab_sim::experiment::presets::{self, PAPER_CONTROLLERS};
-use rovlab_sim::{Outcome, parse_scenario};
+use rovlab_sim::experiment::scenario::ControllerSpec;
+use rovlab_sim::plant::current::{CurrentModel, GaussMarkovCurrent};
+use rovlab_sim::plant::payload::RotationalBlock;
+use rovlab_sim::plant::thruster_dynamics::ThrusterDynamics;
+use rovlab_sim::{Outcome, Scenario, parse_scenario};
 use serde_json::{Value, json};
 
 /// Every JSON pointer to a leaf or container of `value`.
@@ -27,13 +35,63 @@ fn pointers(value: &Value, prefix: String, out: &mut Vec<String>) {
     }
 }
 
+/// A scenario with every optional field of issue 12 set: sensors with an outage, the EKF with its
+/// own vehicle, a Gauss–Markov current, lagged and rate-limited thrusters, an initial state holding
+/// the sphere, eq. (16)'s point-mass block, and an open-loop thrust schedule.
+fn every_realism_field() -> Scenario {
+    let mut s = presets::preset("paper-noise", Some("open_loop"), None).unwrap();
+    s.sensors[4].outages.push(Outage {
+        start_s: 10.0,
+        duration_s: 10.0,
+    });
+    if let EstimatorSpec::Ekf(ekf) = &mut s.estimator {
+        ekf.vehicle = Some(s.vehicle.clone());
+        ekf.payload_aware = false;
+    }
+    s.environment.current = CurrentModel::GaussMarkov(GaussMarkovCurrent::example());
+    s.vehicle.thrusters.dynamics = ThrusterDynamics::FirstOrderRateLimit {
+        time_constant_s: 0.2,
+        max_rate_n_per_s: 400.0,
+    };
+    s.payloads[0].rotational_block = RotationalBlock::PointMass;
+    s.payload_events.clear();
+    s.initial_state = Some(InitialState {
+        position_m: [1.0, -1.0, 2.0],
+        attitude_rad: [0.1, -0.1, 0.5],
+        velocity: [0.1, 0.0, 0.0, 0.0, 0.0, 0.1],
+        payloads: vec!["sphere".into()],
+    });
+    if let ControllerSpec::OpenLoop(o) = &mut s.controller {
+        o.schedule = Some(Schedule {
+            signal: ScheduledSignal::Thrust,
+            interpolation: Interpolation::PiecewiseLinear,
+            points: vec![
+                SchedulePoint {
+                    time_s: 0.0,
+                    values: [0.0; 4],
+                },
+                SchedulePoint {
+                    time_s: 5.0,
+                    values: [20.0, -20.0, 10.0, 30.0],
+                },
+            ],
+        });
+    }
+    s
+}
+
 fn bases() -> Vec<(Value, Vec<String>)> {
+    let noisy = PAPER_CONTROLLERS
+        .iter()
+        .map(|c| presets::preset("paper-noise", Some(c), None).unwrap());
     PAPER_CONTROLLERS
         .iter()
         .chain(&["open_loop"])
         .flat_map(|c| {
             ["text", "authors"].map(|v| presets::preset("paper", Some(c), Some(v)).unwrap())
         })
+        .chain(noisy)
+        .chain([every_realism_field()])
         .map(|s| {
             let value = serde_json::to_value(&s).unwrap();
             let mut p = Vec::new();
@@ -170,9 +228,25 @@ fn extreme_scenario() -> impl Strategy<Value = (usize, Vec<(usize, f64)>)> {
         0.0..1e4f64
     ];
     (
-        0..PAPER_CONTROLLERS.len(),
+        0..2 * PAPER_CONTROLLERS.len(),
         prop::collection::vec((0..8usize, magnitudes), 1..4),
     )
+}
+
+#[test]
+fn the_scenario_with_every_realism_field_is_valid_round_trips_and_runs() {
+    let s = every_realism_field();
+    s.validate().unwrap();
+    let json = serde_json::to_string(&s).unwrap();
+    assert_eq!(parse_scenario(&json).unwrap(), s);
+    let mut short = s;
+    short.simulation.duration_s = 25.0;
+    let result = rovlab_sim::run(&short).unwrap();
+    assert!(matches!(
+        result.outcome,
+        Outcome::Completed | Outcome::Unstable { .. }
+    ));
+    assert!(result.trace.column("x_est").is_some());
 }
 
 #[test]
@@ -184,7 +258,14 @@ fn numerically_hostile_valid_specs_end_as_completed_or_unstable() {
     });
     runner
         .run(&extreme_scenario(), |(c, edits)| {
-            let mut s = presets::preset("paper", Some(PAPER_CONTROLLERS[c]), None).unwrap();
+            // The second half: the same controllers with sensors, the EKF and lagging thrusters.
+            let name = if c < PAPER_CONTROLLERS.len() {
+                "paper"
+            } else {
+                "paper-noise"
+            };
+            let controller = PAPER_CONTROLLERS[c % PAPER_CONTROLLERS.len()];
+            let mut s = presets::preset(name, Some(controller), None).unwrap();
             s.simulation.duration_s = 40.0;
             for (field, x) in edits {
                 match field {
