@@ -425,6 +425,21 @@ mod tests {
     }
 
     #[test]
+    fn the_paper_noise_preset_resolves_by_name() {
+        let run = resolve_run(&RunRequest {
+            preset: Some("paper-noise".into()),
+            controller: Some("mpc".into()),
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(run.label, "MPC");
+        assert!(!run.scenario.estimator.is_none());
+        assert_eq!(run.scenario.sensors.len(), 5);
+        let plain = resolve_run(&paper_request("mpc")).unwrap();
+        assert_ne!(run.scenario_hash, plain.scenario_hash);
+    }
+
+    #[test]
     fn a_preset_resolves_to_its_scenario_and_a_stable_hash() {
         let a = resolve_run(&paper_request("pid")).unwrap();
         let b = resolve_run(&RunRequest {
