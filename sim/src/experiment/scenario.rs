@@ -7,7 +7,6 @@ use serde_json::Value;
 use crate::control::adaptive_mpc::AdaptiveMpcSettings;
 use crate::control::mpc::MpcSettings;
 use crate::control::pid::PidSettings;
-use crate::control::schedule::Schedule;
 use crate::control::sliding_mode::SlidingModeSettings;
 use crate::error::{SpecError, check};
 use crate::estimation::ekf::EstimatorSpec;
@@ -18,6 +17,7 @@ use crate::plant::vehicle::{Environment, VehicleParams};
 use crate::reference::TrajectorySpec;
 
 pub use crate::control::ForceTransform;
+pub use crate::control::open_loop::OpenLoopSettings;
 
 /// Longest simulated duration accepted (s): an hour at 100 Hz is 360 000 steps.
 pub const MAX_DURATION_S: f64 = 3600.0;
@@ -90,16 +90,6 @@ pub enum ControllerSpec {
     Ampc(AdaptiveMpcSettings),
     /// Fixed thruster voltages, no feedback (physics checks, identification experiments).
     OpenLoop(OpenLoopSettings),
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct OpenLoopSettings {
-    /// Voltage of each thruster (V), before saturation and dead-band.
-    pub voltages: [f64; 4],
-    /// A time profile replacing the constant voltages; `null`: the constant `voltages`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub schedule: Option<Schedule>,
 }
 
 /// The control framework of Figure 3 around the controller.
@@ -244,13 +234,7 @@ impl ControllerSpec {
             ControllerSpec::MfHosmc(s) => s.validate(),
             ControllerSpec::Mpc(s) => s.validate(),
             ControllerSpec::Ampc(s) => s.validate(),
-            ControllerSpec::OpenLoop(s) => {
-                check::all_finite("voltages", &s.voltages)?;
-                match &s.schedule {
-                    Some(schedule) => schedule.validate().map_err(|e| e.within("schedule")),
-                    None => Ok(()),
-                }
-            }
+            ControllerSpec::OpenLoop(s) => s.validate(),
         }
     }
 }

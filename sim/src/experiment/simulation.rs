@@ -1,14 +1,12 @@
 //! The closed loop of Figure 3, integrated with RK4 (Section 4.3): reference → controller →
 //! force transform (21) → allocation (22) → inverse fit, saturation → thrusters (18)-(19) → plant (5).
 
-use std::time::Instant;
-
 use nalgebra::{SVector, Vector3, Vector4, Vector6};
 
 use crate::control::adaptive_mpc::AdaptiveMpcController;
 use crate::control::mpc::MpcController;
+use crate::control::open_loop::OpenLoop;
 use crate::control::pid::Pid;
-use crate::control::schedule::{Schedule, ScheduledSignal};
 use crate::control::sliding_mode::SlidingMode;
 use crate::control::{
     ControlInput, Controller, ControllerContext, PayloadChange, body_force_4dof, inertial_force,
@@ -31,6 +29,7 @@ use crate::plant::dynamics::{self, Attitude, State};
 use crate::plant::thruster_dynamics::ThrusterDynamics;
 use crate::plant::thrusters::{ThrustCommand, Thrusters};
 use crate::reference::{Reference, ReferenceSample};
+use crate::stopwatch::Stopwatch;
 
 /// Most continuous controller states the integrator carries.
 pub const MAX_CONTROLLER_STATES: usize = 8;
@@ -102,8 +101,7 @@ pub fn run_with(
 
 enum Actuation {
     Feedback(Box<dyn Controller>),
-    Voltages(Vector4<f64>),
-    Scheduled(Schedule),
+    Voltages(OpenLoop),
 }
 
 /// What the controller sees of the plant: the truth, or the estimator's estimate.
@@ -166,6 +164,7 @@ struct Simulation<'a> {
     /// The last reference sample: RK4's second and third stages share their time.
     last_reference: std::cell::Cell<(f64, ReferenceSample)>,
     metrics: MetricsAccumulator,
+    stopwatch: Stopwatch,
     /// The trace's columns, and the row buffer they are written into at each logged sample.
     channels: ChannelSet,
     row: Vec<f64>,
@@ -187,6 +186,7 @@ impl<'a> Simulation<'a> {
         let environment = &scenario.environment;
         let nominal_body = RigidBody::vehicle(&scenario.vehicle, environment);
         let thrusters = Thrusters::new(&scenario.vehicle.thrusters);
+        let stopwatch = Stopwatch::start();
         let reference = scenario
             .trajectory
             .build()
@@ -196,12 +196,13 @@ impl<'a> Simulation<'a> {
             plant_step: scenario.simulation.step_s,
             duration: scenario.simulation.duration_s,
             thrusters: &thrusters,
+            stopwatch,
         };
         let actuation =
             build_actuation(&scenario.controller, &context).map_err(|e| e.within("controller"))?;
         let controller_states = match &actuation {
             Actuation::Feedback(c) => c.continuous_state_len(),
-            Actuation::Voltages(_) | Actuation::Scheduled(_) => 0,
+            Actuation::Voltages(_) => 0,
         };
         if controller_states > MAX_CONTROLLER_STATES {
             return Err(SpecError::new(
@@ -216,12 +217,6 @@ impl<'a> Simulation<'a> {
             (p / scenario.simulation.step_s).round().max(1.0) as usize
         });
         let steps = scenario.steps();
-        let actuation = match (&scenario.controller, actuation) {
-            (ControllerSpec::OpenLoop(s), Actuation::Voltages(_)) if s.schedule.is_some() => {
-                Actuation::Scheduled(s.schedule.clone().expect("checked"))
-            }
-            (_, a) => a,
-        };
         let channels = ChannelSet::for_scenario(scenario);
         Ok(Self {
             scenario,
@@ -240,6 +235,7 @@ impl<'a> Simulation<'a> {
             major_calls: 0,
             last_reference: std::cell::Cell::new((f64::NAN, ReferenceSample::default())),
             metrics: MetricsAccumulator::new(scenario.simulation.step_s),
+            stopwatch,
             row: Vec::with_capacity(channels.len()),
             trace: Trace::new(
                 channels.names(),
@@ -263,7 +259,7 @@ impl<'a> Simulation<'a> {
     }
 
     fn run(&mut self, should_stop: &mut dyn FnMut(Progress) -> bool) -> RunResult {
-        let started = Instant::now();
+        let started = self.stopwatch.seconds();
         let sim = &self.scenario.simulation;
         let (dt, steps) = (sim.step_s, self.scenario.steps());
         let mut state = Augmented::zeros();
@@ -329,7 +325,7 @@ impl<'a> Simulation<'a> {
         }
         let mut metrics = self
             .metrics
-            .finish(unstable_onset, started.elapsed().as_secs_f64());
+            .finish(unstable_onset, self.stopwatch.seconds_since(started));
         if self.estimator.is_some() {
             metrics.values.extend(self.estimation.finish());
         }
@@ -482,7 +478,7 @@ impl<'a> Simulation<'a> {
             (error, error_rate)
         };
         let force_inertial = match &mut self.actuation {
-            Actuation::Voltages(_) | Actuation::Scheduled(_) => Vector4::zeros(),
+            Actuation::Voltages(_) => Vector4::zeros(),
             Actuation::Feedback(controller) if update => {
                 let input = ControlInput {
                     time,
@@ -506,11 +502,11 @@ impl<'a> Simulation<'a> {
                 if stage == 0 {
                     self.major_calls += 1;
                 }
-                let started = timed.then(Instant::now);
+                let started = timed.then(|| self.stopwatch.seconds());
                 let force = controller.evaluate(&input, &continuous[..n]);
                 if let Some(started) = started {
                     self.metrics
-                        .record_controller_call(started.elapsed().as_secs_f64());
+                        .record_controller_call(self.stopwatch.seconds_since(started));
                 }
                 self.held_force = force;
                 force
@@ -518,8 +514,7 @@ impl<'a> Simulation<'a> {
             Actuation::Feedback(_) => self.held_force,
         };
         let command = match &self.actuation {
-            Actuation::Voltages(v) => self.voltage_command(v),
-            Actuation::Scheduled(s) => self.scheduled_command(s, time),
+            Actuation::Voltages(open_loop) => open_loop.command_at(&self.thrusters, time),
             Actuation::Feedback(_) => self.thrusters.command(&body_force_4dof(
                 self.scenario.control.force_transform,
                 &seen.attitude,
@@ -549,45 +544,6 @@ impl<'a> Simulation<'a> {
         let sample = self.reference.sample(time);
         self.last_reference.set((time, sample));
         sample
-    }
-
-    fn scheduled_command(&self, schedule: &Schedule, time: f64) -> ThrustCommand {
-        let values = schedule.at(time);
-        match schedule.signal {
-            ScheduledSignal::Voltage => self.voltage_command(&values),
-            ScheduledSignal::Thrust => {
-                let limit = self.thrusters.params.voltage_limit_v;
-                let thrust = Vector4::from_fn(|i, _| {
-                    let (lo, hi) = (
-                        self.thrusters.thrust_at(i, -limit),
-                        self.thrusters.thrust_at(i, limit),
-                    );
-                    values[i].clamp(lo, hi)
-                });
-                ThrustCommand {
-                    desired_thrust: values,
-                    voltage: Vector4::from_fn(|i, _| {
-                        self.thrusters
-                            .voltage_for(i, thrust[i])
-                            .clamp(-limit, limit)
-                    }),
-                    thrust,
-                    saturated: std::array::from_fn(|i| thrust[i] != values[i]),
-                }
-            }
-        }
-    }
-
-    fn voltage_command(&self, voltages: &Vector4<f64>) -> ThrustCommand {
-        let limit = self.thrusters.params.voltage_limit_v;
-        let voltage = voltages.map(|v| v.clamp(-limit, limit));
-        let thrust = Vector4::from_fn(|i, _| self.thrusters.thrust_at(i, voltage[i]));
-        ThrustCommand {
-            desired_thrust: thrust,
-            voltage,
-            thrust,
-            saturated: std::array::from_fn(|i| voltage[i].abs() >= limit),
-        }
     }
 
     /// One RK4 step of plant and controller states. With zero-order hold the thrust of the major
@@ -774,7 +730,7 @@ fn build_actuation(
         ControllerSpec::Ampc(s) => {
             Actuation::Feedback(Box::new(AdaptiveMpcController::new(s, context)?))
         }
-        ControllerSpec::OpenLoop(s) => Actuation::Voltages(Vector4::from(s.voltages)),
+        ControllerSpec::OpenLoop(s) => Actuation::Voltages(OpenLoop::new(s)),
     })
 }
 
