@@ -36,7 +36,7 @@ pub enum EstimatorSpec {
     #[default]
     None,
     /// An extended Kalman filter; controllers get its estimate.
-    Ekf(EkfSettings),
+    Ekf(Box<EkfSettings>),
 }
 
 impl EstimatorSpec {

@@ -135,10 +135,10 @@ pub fn paper_noise(controller: &str, variant: Variant) -> Result<Scenario, SpecE
     };
     s.seed = PAPER_NOISE_SEED;
     s.sensors = SensorSpec::suite();
-    s.estimator = EstimatorSpec::Ekf(EkfSettings {
+    s.estimator = EstimatorSpec::Ekf(Box::new(EkfSettings {
         thruster_time_constant_s: Some(tau),
         ..EkfSettings::default()
-    });
+    }));
     Ok(s)
 }
 

@@ -368,14 +368,14 @@ impl<'a> Simulation<'a> {
         self.rebuild_bodies();
         let restart = self.scenario.simulation.event_handling == EventHandling::Restart;
         self.notify_payload_change(time, event.action == PayloadAction::Pickup);
-        if let Actuation::Feedback(controller) = &mut self.actuation {
-            if self.scenario.control.reset_on_payload_event || restart {
-                controller.reset();
-                for i in 0..self.controller_states {
-                    state[12 + i] = 0.0;
-                }
-                self.held_force = Vector4::zeros();
+        if let Actuation::Feedback(controller) = &mut self.actuation
+            && (self.scenario.control.reset_on_payload_event || restart)
+        {
+            controller.reset();
+            for i in 0..self.controller_states {
+                state[12 + i] = 0.0;
             }
+            self.held_force = Vector4::zeros();
         }
     }
 
