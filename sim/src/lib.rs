@@ -24,6 +24,7 @@ pub mod experiment;
 pub mod linalg;
 pub mod math;
 pub mod plant;
+pub mod random;
 pub mod reference;
 pub mod stopwatch;
 

@@ -8,6 +8,7 @@
 
 use nalgebra::Vector4;
 
+use crate::control::schedule::ScheduledSignal;
 use crate::control::{ForceTransform, body_force_4dof};
 use crate::experiment::scenario::{ControllerSpec, Scenario};
 use crate::math::wrap_angle;
@@ -38,6 +39,8 @@ pub enum Signal {
     Voltage,
     /// How many payloads the vehicle holds.
     PayloadsHeld,
+    /// The estimator's state estimate x̂ = [η̂ ν̂].
+    Estimate,
 }
 
 /// How a channel is rebuilt from the other channels of its row (and the scenario), bit for bit.
@@ -76,12 +79,22 @@ pub enum Members {
 pub enum Presence {
     /// In every trace.
     Always,
+    /// When an estimator runs.
+    WithEstimator,
+    /// When the thrust channels are functions of the voltages (instant thrusters, no thrust schedule).
+    ThrustFromVoltage,
+    /// Otherwise: the applied thrust is a plant state or a schedule, recorded as is.
+    ThrustRecorded,
 }
 
 /// What a run's trace holds besides the fixed channels: the size of its channel groups.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RunShape {
     pub thrusters: usize,
+    /// An estimator runs: the `<state>_est` channels are present.
+    pub estimator: bool,
+    /// `thrust_*` and `desired_thrust_*` are functions of the voltages (derivable).
+    pub thrust_from_voltage: bool,
 }
 
 impl Default for RunShape {
@@ -89,20 +102,31 @@ impl Default for RunShape {
     fn default() -> Self {
         Self {
             thrusters: THRUSTERS,
+            estimator: false,
+            thrust_from_voltage: true,
         }
     }
 }
 
 impl RunShape {
-    pub fn of(_scenario: &Scenario) -> Self {
-        Self::default()
+    pub fn of(scenario: &Scenario) -> Self {
+        let thrust_schedule = matches!(&scenario.controller, ControllerSpec::OpenLoop(s)
+            if s.schedule.as_ref().is_some_and(|s| s.signal == ScheduledSignal::Thrust));
+        Self {
+            estimator: !scenario.estimator.is_none(),
+            thrust_from_voltage: scenario.vehicle.thrusters.dynamics.is_none() && !thrust_schedule,
+            ..Self::default()
+        }
     }
 }
 
 impl Presence {
-    fn holds(self, _shape: &RunShape) -> bool {
+    fn holds(self, shape: &RunShape) -> bool {
         match self {
             Presence::Always => true,
+            Presence::WithEstimator => shape.estimator,
+            Presence::ThrustFromVoltage => shape.thrust_from_voltage,
+            Presence::ThrustRecorded => !shape.thrust_from_voltage,
         }
     }
 }
@@ -134,6 +158,10 @@ const fn group(
         production,
         presence: Presence::Always,
     }
+}
+
+const fn present(group: ChannelGroup, presence: Presence) -> ChannelGroup {
+    ChannelGroup { presence, ..group }
 }
 
 use Members::{Named, PerThruster};
@@ -202,19 +230,39 @@ pub const CHANNEL_TABLE: &[ChannelGroup] = &[
         Recorded,
     ),
     group(Named(&["tau_n"]), "N·m", Signal::ForceInertial, 3, Recorded),
-    group(
-        PerThruster("desired_thrust"),
-        "N",
-        Signal::DesiredThrust,
-        0,
-        Derived(Derivation::DesiredThrust),
+    present(
+        group(
+            PerThruster("desired_thrust"),
+            "N",
+            Signal::DesiredThrust,
+            0,
+            Derived(Derivation::DesiredThrust),
+        ),
+        Presence::ThrustFromVoltage,
     ),
-    group(
-        PerThruster("thrust"),
-        "N",
-        Signal::Thrust,
-        0,
-        Derived(Derivation::Thrust),
+    present(
+        group(
+            PerThruster("desired_thrust"),
+            "N",
+            Signal::DesiredThrust,
+            0,
+            Recorded,
+        ),
+        Presence::ThrustRecorded,
+    ),
+    present(
+        group(
+            PerThruster("thrust"),
+            "N",
+            Signal::Thrust,
+            0,
+            Derived(Derivation::Thrust),
+        ),
+        Presence::ThrustFromVoltage,
+    ),
+    present(
+        group(PerThruster("thrust"), "N", Signal::Thrust, 0, Recorded),
+        Presence::ThrustRecorded,
     ),
     group(PerThruster("voltage"), "V", Signal::Voltage, 0, Recorded),
     group(
@@ -223,6 +271,46 @@ pub const CHANNEL_TABLE: &[ChannelGroup] = &[
         Signal::PayloadsHeld,
         0,
         Recorded,
+    ),
+    present(
+        group(
+            Named(&["x_est", "y_est", "z_est"]),
+            "m",
+            Signal::Estimate,
+            0,
+            Recorded,
+        ),
+        Presence::WithEstimator,
+    ),
+    present(
+        group(
+            Named(&["phi_est", "theta_est", "psi_est"]),
+            "rad",
+            Signal::Estimate,
+            3,
+            Recorded,
+        ),
+        Presence::WithEstimator,
+    ),
+    present(
+        group(
+            Named(&["u_est", "v_est", "w_est"]),
+            "m/s",
+            Signal::Estimate,
+            6,
+            Recorded,
+        ),
+        Presence::WithEstimator,
+    ),
+    present(
+        group(
+            Named(&["p_est", "q_est", "r_est"]),
+            "rad/s",
+            Signal::Estimate,
+            9,
+            Recorded,
+        ),
+        Presence::WithEstimator,
     ),
 ];
 
@@ -259,6 +347,8 @@ pub struct Sample<'a> {
     pub force_inertial: &'a Vector4<f64>,
     pub command: &'a ThrustCommand,
     pub payloads_held: usize,
+    /// The estimator's x̂, when one runs.
+    pub estimate: Option<&'a [f64]>,
 }
 
 impl Sample<'_> {
@@ -274,6 +364,7 @@ impl Sample<'_> {
             Signal::Thrust => self.command.thrust[component],
             Signal::Voltage => self.command.voltage[component],
             Signal::PayloadsHeld => self.payloads_held as f64,
+            Signal::Estimate => self.estimate.map_or(f64::NAN, |e| e[component]),
         }
     }
 }
@@ -491,7 +582,10 @@ mod tests {
 
     #[test]
     fn groups_per_thruster_follow_the_run_shape() {
-        let six = ChannelSet::new(&RunShape { thrusters: 6 });
+        let six = ChannelSet::new(&RunShape {
+            thrusters: 6,
+            ..RunShape::default()
+        });
         assert!(six.get("voltage_6").is_some());
         assert!(ChannelSet::standard().get("voltage_5").is_none());
         assert_eq!(six.len(), ChannelSet::standard().len() + 3 * 2);

@@ -2,6 +2,7 @@
 //! records (its channels in one table, [`channels`]), and the metrics and tables of Table 1.
 
 pub mod channels;
+pub mod initial_state;
 pub mod metrics;
 pub mod presets;
 pub mod scenario;
