@@ -351,13 +351,24 @@ fn resolve_sweep(
             format!("at most {MAX_SWEEP_PARAMETERS} parameters"),
         ));
     }
-    let mut combinations: usize = 1;
+    let mut combinations: Option<usize> = Some(1);
     for (i, parameter) in sweep.parameters.iter().enumerate() {
         let field = format!("sweep.parameters[{i}]");
         if !parameter.path.starts_with('/') {
             return Err(ServiceError::invalid(
                 format!("{field}.path"),
                 "must be a JSON pointer such as /controller/kp/0",
+            ));
+        }
+        if let Some(first) = sweep.parameters[..i]
+            .iter()
+            .position(|other| other.path == parameter.path)
+        {
+            return Err(ServiceError::invalid(
+                format!("{field}.path"),
+                format!(
+                    "repeats sweep.parameters[{first}].path; give each path once, with all its values"
+                ),
             ));
         }
         if !base.pointer(&parameter.path).is_some_and(Value::is_number) {
@@ -380,16 +391,20 @@ fn resolve_sweep(
                 ));
             }
         }
-        combinations = combinations.saturating_mul(parameter.values.len());
+        combinations = combinations.and_then(|n| n.checked_mul(parameter.values.len()));
     }
-    if combinations > max_runs {
-        return Err(ServiceError::invalid(
-            "sweep.parameters",
-            format!(
-                "the grid has {combinations} combinations; at most {max_runs} runs per experiment"
-            ),
-        ));
-    }
+    let combinations = match combinations {
+        Some(n) if n <= max_runs => n,
+        _ => {
+            return Err(ServiceError::invalid(
+                "sweep.parameters",
+                format!(
+                    "the grid has {} combinations; at most {max_runs} runs per experiment",
+                    grid_size(sweep)
+                ),
+            ));
+        }
+    };
     let mut runs = Vec::with_capacity(combinations);
     for index in 0..combinations {
         let mut value = base.clone();
@@ -410,6 +425,25 @@ fn resolve_sweep(
         runs.push(ResolvedRun::new(Some(label), scenario));
     }
     Ok(runs)
+}
+
+/// The number of grid points, in words: exact, or "more than 10^k" when it overflows `usize`.
+fn grid_size(sweep: &Sweep) -> String {
+    let exact = sweep
+        .parameters
+        .iter()
+        .try_fold(1usize, |n, p| n.checked_mul(p.values.len()));
+    match exact {
+        Some(n) => n.to_string(),
+        None => {
+            let digits: f64 = sweep
+                .parameters
+                .iter()
+                .map(|p| (p.values.len() as f64).log10())
+                .sum();
+            format!("about 10^{}", digits.floor())
+        }
+    }
 }
 
 #[cfg(test)]
@@ -497,5 +531,51 @@ mod tests {
         );
         let too_many = resolve_experiment(&request, 5).unwrap_err();
         assert_eq!(too_many.field(), Some("sweep.parameters"));
+    }
+
+    fn paper_sweep(parameters: Vec<SweepParameter>) -> ExperimentRequest {
+        ExperimentRequest {
+            preset: Some("paper".into()),
+            controller: Some("pid".into()),
+            sweep: Some(Sweep { parameters }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_sweep_that_repeats_a_path_is_refused_naming_the_repeat() {
+        let kp = |values: Vec<f64>| SweepParameter {
+            path: "/controller/kp/0".into(),
+            values,
+        };
+        let error =
+            resolve_experiment(&paper_sweep(vec![kp(vec![1.0]), kp(vec![3.0])]), 100).unwrap_err();
+        assert_eq!(error.field(), Some("sweep.parameters[1].path"), "{error}");
+        assert!(error.to_string().contains("sweep.parameters[0]"), "{error}");
+    }
+
+    #[test]
+    fn an_overflowing_grid_is_reported_without_saturating() {
+        let parameters = ["kp", "ki"]
+            .iter()
+            .flat_map(|gain| (0..4).map(move |i| format!("/controller/{gain}/{i}")))
+            .map(|path| SweepParameter {
+                path,
+                values: vec![1.0; 400],
+            })
+            .collect();
+        let mut request = paper_sweep(parameters);
+        let error = resolve_experiment(&request, 1000).unwrap_err();
+        let message = error.to_string();
+        assert_eq!(error.field(), Some("sweep.parameters"), "{message}");
+        assert!(!message.contains(&usize::MAX.to_string()), "{message}");
+        // 400^8 = 6.5536e20 combinations.
+        assert!(message.contains("about 10^20 combinations"), "{message}");
+        request.sweep.as_mut().unwrap().parameters.truncate(2);
+        let message = resolve_experiment(&request, 1000).unwrap_err().to_string();
+        assert!(
+            message.contains("the grid has 160000 combinations"),
+            "{message}"
+        );
     }
 }
