@@ -2,8 +2,11 @@
 //! records, and the metrics and tables of Table 1.
 
 pub mod metrics;
+pub mod monte_carlo;
 pub mod presets;
+pub mod sample_table;
 pub mod scenario;
 pub mod simulation;
+pub mod statistics;
 pub mod table;
 pub mod trace;

@@ -29,6 +29,9 @@ pub struct TableRow {
     pub metric: String,
     /// Human label with units (`RMSE x (m)`).
     pub label: String,
+    /// Which statistic over Monte Carlo samples (`mean`, `std`, `p5`, `p50`, `p95`, `ci95`, ...);
+    /// `None` in a table of single runs.
+    pub stat: Option<String>,
     /// One per column; `None` when that run lacks the metric.
     pub values: Vec<Option<f64>>,
 }
@@ -40,7 +43,7 @@ pub struct ComparisonTable {
 }
 
 /// Table 1's rows: (metric key, SI label, paper label).
-fn table_one_rows() -> Vec<(String, String, String)> {
+pub(crate) fn table_one_rows() -> Vec<(String, String, String)> {
     let mut rows = vec![(
         "compute_seconds".to_string(),
         "t_comp (s)".to_string(),
@@ -113,6 +116,7 @@ pub fn comparison_table(runs: &[(String, &Metrics)], units: Units) -> Comparison
             TableRow {
                 metric,
                 label,
+                stat: None,
                 values,
             }
         })
@@ -121,6 +125,7 @@ pub fn comparison_table(runs: &[(String, &Metrics)], units: Units) -> Comparison
         TableRow {
             metric: metric.to_string(),
             label: label.to_string(),
+            stat: None,
             values: runs
                 .iter()
                 .map(|(_, m)| m.values.get(*metric).copied())
@@ -130,10 +135,13 @@ pub fn comparison_table(runs: &[(String, &Metrics)], units: Units) -> Comparison
     ComparisonTable { columns, rows }
 }
 
-fn format_value(metric: &str, value: Option<f64>) -> String {
+fn format_value(row: &TableRow, value: Option<f64>) -> String {
     match value {
         None => "–".into(),
-        Some(v) if metric == "unstable" => if v != 0.0 { "yes" } else { "no" }.into(),
+        Some(v) if row.metric == "unstable" && row.stat.is_none() => {
+            if v != 0.0 { "yes" } else { "no" }.into()
+        }
+        Some(v) if row.stat.as_deref() == Some("count") => format!("{v}"),
         Some(v) if v.is_nan() => "–".into(),
         Some(v) if v != 0.0 && (v.abs() >= 1e5 || v.abs() < 1e-3) => format!("{v:.3e}"),
         Some(v) => format!("{v:.3}"),
@@ -141,20 +149,32 @@ fn format_value(metric: &str, value: Option<f64>) -> String {
 }
 
 impl ComparisonTable {
+    /// A table of statistics over samples: its rows carry a `stat`, shown in a column of its own.
+    pub fn has_stats(&self) -> bool {
+        self.rows.iter().any(|row| row.stat.is_some())
+    }
+
     pub fn to_markdown(&self) -> String {
         let mut out = String::new();
         let columns: Vec<String> = self.columns.iter().map(|c| c.replace('|', "\\|")).collect();
-        let _ = writeln!(out, "| | {} |", columns.join(" | "));
-        let _ = writeln!(out, "|---|{}", "---:|".repeat(self.columns.len()));
+        let stats = self.has_stats();
+        let (stat_head, stat_rule) = if stats { (" stat |", "---|") } else { ("", "") };
+        let _ = writeln!(out, "| |{stat_head} {} |", columns.join(" | "));
+        let _ = writeln!(
+            out,
+            "|---|{stat_rule}{}",
+            "---:|".repeat(self.columns.len())
+        );
         for row in &self.rows {
-            let cells: Vec<String> = row
-                .values
-                .iter()
-                .map(|v| format_value(&row.metric, *v))
-                .collect();
+            let cells: Vec<String> = row.values.iter().map(|v| format_value(row, *v)).collect();
+            let stat = if stats {
+                format!(" {} |", row.stat.as_deref().unwrap_or(""))
+            } else {
+                String::new()
+            };
             let _ = writeln!(
                 out,
-                "| {} | {} |",
+                "| {} |{stat} {} |",
                 row.label.replace('|', "\\|"),
                 cells.join(" | ")
             );
@@ -162,18 +182,26 @@ impl ComparisonTable {
         out
     }
 
-    /// CSV with full precision; empty cells where a run lacks a metric.
+    /// CSV with full precision; empty cells where a run lacks a metric. A table of statistics
+    /// has a `stat` column after `metric`.
     pub fn to_csv(&self) -> String {
         let mut out = String::new();
         let quoted: Vec<String> = self.columns.iter().map(|c| csv_field(c)).collect();
-        let _ = writeln!(out, "metric,{}", quoted.join(","));
+        let stats = self.has_stats();
+        let stat_head = if stats { "stat," } else { "" };
+        let _ = writeln!(out, "metric,{stat_head}{}", quoted.join(","));
         for row in &self.rows {
             let cells: Vec<String> = row
                 .values
                 .iter()
                 .map(|v| v.map_or(String::new(), |v| v.to_string()))
                 .collect();
-            let _ = writeln!(out, "{},{}", row.metric, cells.join(","));
+            let stat = if stats {
+                format!("{},", row.stat.as_deref().unwrap_or(""))
+            } else {
+                String::new()
+            };
+            let _ = writeln!(out, "{},{stat}{}", row.metric, cells.join(","));
         }
         out
     }
