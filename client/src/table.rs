@@ -43,13 +43,23 @@ fn cell(value: f64) -> String {
     }
 }
 
+/// A Monte Carlo table: its rows carry a statistic (`mean`, `p95`, ...), shown in its own column.
+fn has_stats(table: &pb::ComparisonTable) -> bool {
+    table.rows.iter().any(|row| !row.stat.is_empty())
+}
+
 fn markdown(table: &pb::ComparisonTable) -> String {
+    let stats = has_stats(table);
     let mut out = String::new();
-    out.push_str("| metric |");
+    out.push_str(if stats {
+        "| metric | stat |"
+    } else {
+        "| metric |"
+    });
     for column in &table.columns {
         out.push_str(&format!(" {} |", column.replace('|', "\\|")));
     }
-    out.push_str("\n|---|");
+    out.push_str(if stats { "\n|---|---|" } else { "\n|---|" });
     out.push_str(&"---:|".repeat(table.columns.len()));
     out.push('\n');
     for row in &table.rows {
@@ -59,6 +69,9 @@ fn markdown(table: &pb::ComparisonTable) -> String {
             &row.label
         };
         out.push_str(&format!("| {} |", name.replace('|', "\\|")));
+        if stats {
+            out.push_str(&format!(" {} |", row.stat));
+        }
         for value in &row.values {
             out.push_str(&format!(" {} |", cell(*value)));
         }
@@ -76,7 +89,8 @@ fn csv_field(text: &str) -> String {
 }
 
 fn csv(table: &pb::ComparisonTable) -> String {
-    let mut out = String::from("metric");
+    let stats = has_stats(table);
+    let mut out = String::from(if stats { "metric,stat" } else { "metric" });
     for column in &table.columns {
         out.push(',');
         out.push_str(&csv_field(column));
@@ -84,6 +98,10 @@ fn csv(table: &pb::ComparisonTable) -> String {
     out.push('\n');
     for row in &table.rows {
         out.push_str(&csv_field(&row.metric));
+        if stats {
+            out.push(',');
+            out.push_str(&csv_field(&row.stat));
+        }
         for value in &row.values {
             out.push(',');
             if !value.is_nan() {
@@ -104,11 +122,17 @@ fn json(table: &pb::ComparisonTable) -> serde_json::Value {
         "columns": table.columns,
         "run_ids": table.run_ids,
         "units": table.units,
-        "rows": table.rows.iter().map(|row| serde_json::json!({
-            "metric": row.metric,
-            "label": row.label,
-            "values": row.values.iter().map(number).collect::<Vec<_>>(),
-        })).collect::<Vec<_>>(),
+        "rows": table.rows.iter().map(|row| {
+            let mut json = serde_json::json!({
+                "metric": row.metric,
+                "label": row.label,
+                "values": row.values.iter().map(number).collect::<Vec<_>>(),
+            });
+            if !row.stat.is_empty() {
+                json["stat"] = row.stat.clone().into();
+            }
+            json
+        }).collect::<Vec<_>>(),
     })
 }
 
@@ -125,11 +149,13 @@ mod tests {
                     metric: "rmse_x".into(),
                     values: vec![3.525, 0.235],
                     label: "RMSE x (m)".into(),
+                    stat: String::new(),
                 },
                 pb::TableRow {
                     metric: "mpc_solve_seconds_p99".into(),
                     values: vec![f64::NAN, 1.5e-4],
                     label: String::new(),
+                    stat: String::new(),
                 },
             ],
             units: "si".into(),

@@ -63,6 +63,11 @@ pub struct Config {
     #[arg(long, env = "ROVLAB_MAX_EXPERIMENT_RUNS", default_value_t = 1000)]
     pub max_experiment_runs: usize,
 
+    /// Most samples of one Monte Carlo experiment (`monte_carlo.runs`); every column gets that
+    /// many runs, and all of them count against --max-experiment-runs.
+    #[arg(long, env = "ROVLAB_MAX_MONTE_CARLO_RUNS", default_value_t = 1000)]
+    pub max_monte_carlo_runs: usize,
+
     /// Connections of the read pool (writes go through a single connection).
     #[arg(long, env = "ROVLAB_READ_CONNECTIONS", default_value_t = 4)]
     pub read_connections: u32,
@@ -174,6 +179,9 @@ impl Config {
         }
         if self.max_experiment_runs == 0 {
             return Err("--max-experiment-runs must be at least 1".into());
+        }
+        if self.max_monte_carlo_runs == 0 {
+            return Err("--max-monte-carlo-runs must be at least 1".into());
         }
         if self.read_connections == 0 {
             return Err("--read-connections must be at least 1".into());

@@ -25,6 +25,8 @@ pub struct Claim {
     pub attempt: i64,
     pub scenario_json: String,
     pub duration_s: f64,
+    /// Store the trace with the result (false: metrics only).
+    pub keep_trace: bool,
 }
 
 /// A series reported with a run, encoded like trace chunks.
@@ -86,7 +88,7 @@ pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
          started_ms = ?, progress = 0 \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
-         RETURNING id, attempts, scenario_json, duration_s",
+         RETURNING id, attempts, scenario_json, duration_s, keep_trace",
     )
     .bind(&token)
     .bind(lease_end(lease))
@@ -101,6 +103,7 @@ pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
             attempt: row.try_get("attempts")?,
             scenario_json: row.try_get("scenario_json")?,
             duration_s: row.try_get("duration_s")?,
+            keep_trace: row.try_get("keep_trace")?,
         })
     })
     .transpose()

@@ -120,6 +120,8 @@ pub struct NewRun {
     pub idempotency_key: Option<String>,
     /// Fingerprint of the request, so a reused idempotency key with another request is caught.
     pub request_hash: Option<String>,
+    /// Store the trace when the run ends (metrics are always stored).
+    pub keep_trace: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -335,8 +337,8 @@ impl Store {
         for run in runs {
             let seq: i64 = sqlx::query_scalar(
                 "INSERT INTO runs (id, experiment_id, position, label, name, tags_json, controller, controller_key, \
-                 scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, created_ms) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
+                 scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, created_ms, keep_trace) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
             )
             .bind(&run.id)
             .bind(experiment.map(|e| e.id.as_str()))
@@ -353,6 +355,7 @@ impl Store {
             .bind(&run.idempotency_key)
             .bind(&run.request_hash)
             .bind(now)
+            .bind(run.keep_trace)
             .fetch_one(&mut *tx)
             .await?;
             for tag in &run.tags {
@@ -500,6 +503,62 @@ impl Store {
                     paper: units == "paper",
                     value: row.try_get("value")?,
                 })
+            })
+            .collect()
+    }
+
+    /// The request an experiment was submitted with (JSON, as stored).
+    pub async fn experiment_request_json(&self, id: &str) -> DbResult<Option<String>> {
+        sqlx::query_scalar("SELECT request_json FROM experiments WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await
+    }
+
+    /// `(run id, label)` of an experiment's runs in position order, without their scenarios.
+    pub async fn experiment_run_labels(
+        &self,
+        experiment_id: &str,
+    ) -> DbResult<Vec<(String, String)>> {
+        let rows = sqlx::query(
+            "SELECT id, label FROM runs WHERE experiment_id = ? ORDER BY position, seq",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|row| Ok((row.try_get("id")?, row.try_get("label")?)))
+            .collect()
+    }
+
+    /// The named metrics of every run of an experiment, in one query: `(run id, metric)`.
+    pub async fn experiment_metrics(
+        &self,
+        experiment_id: &str,
+        names: &[&str],
+    ) -> DbResult<Vec<(String, MetricRow)>> {
+        let mut query = QueryBuilder::<Sqlite>::new(
+            "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
+             WHERE r.experiment_id = ",
+        );
+        query.push_bind(experiment_id).push(" AND m.name IN (");
+        let mut separated = query.separated(", ");
+        for name in names {
+            separated.push_bind(*name);
+        }
+        query.push(")");
+        let rows = query.build().fetch_all(&self.reader).await?;
+        rows.iter()
+            .map(|row| {
+                let units: String = row.try_get("units")?;
+                Ok((
+                    row.try_get("run_id")?,
+                    MetricRow {
+                        name: row.try_get("name")?,
+                        paper: units == "paper",
+                        value: row.try_get("value")?,
+                    },
+                ))
             })
             .collect()
     }

@@ -143,6 +143,7 @@ fn spawn_simulation(
     let run_id = claim.run_id.clone();
     let time_limit = context.run_timeout;
     let duration_s = claim.duration_s;
+    let keep_trace = claim.keep_trace;
     let span = tracing::Span::current();
     tokio::task::spawn_blocking(move || {
         let _span = span.enter();
@@ -153,9 +154,19 @@ fn spawn_simulation(
             &events,
             &run_id,
             time_limit,
-            duration_s,
+            Encoding {
+                duration_s,
+                keep_trace,
+            },
         )
     })
+}
+
+/// What the stored result needs beside the simulation's output.
+struct Encoding {
+    duration_s: f64,
+    /// Encode the trace (false: metrics and series only).
+    keep_trace: bool,
 }
 
 /// Simulates a stored scenario, publishing progress and stopping when `control` says so, then
@@ -166,7 +177,7 @@ fn simulate(
     events: &EventBus,
     run_id: &str,
     time_limit: Duration,
-    duration_s: f64,
+    encoding: Encoding,
 ) -> Simulated {
     let started = Instant::now();
     let scenario = parse_scenario(scenario_json);
@@ -190,7 +201,7 @@ fn simulate(
                 control.stop_reason(),
                 time_limit,
                 wall_time,
-                duration_s,
+                &encoding,
             )
         });
     Simulated {
@@ -401,8 +412,9 @@ fn encode_result(
     stop: Option<StopReason>,
     time_limit: Duration,
     wall_time: Duration,
-    duration: f64,
+    encoding: &Encoding,
 ) -> FinishedRun {
+    let duration = encoding.duration_s;
     let (status, outcome, outcome_time_s, error) = match result.outcome {
         Outcome::Completed => (RunStatus::Done, Some(RunOutcome::Completed), None, None),
         Outcome::Unstable { onset_time_s } => (
@@ -452,12 +464,14 @@ fn encode_result(
                 value: Some(*value),
             }),
     );
-    let trace = encode_trace(
-        &result.trace.columns,
-        &result.trace.data,
-        DEFAULT_CHUNK_ROWS,
-        &derivable_channels(scenario, &result.trace),
-    );
+    let trace = encoding.keep_trace.then(|| {
+        encode_trace(
+            &result.trace.columns,
+            &result.trace.data,
+            DEFAULT_CHUNK_ROWS,
+            &derivable_channels(scenario, &result.trace),
+        )
+    });
     let series = result
         .series
         .iter()
@@ -476,7 +490,7 @@ fn encode_result(
         wall_time_s: wall_time.as_secs_f64(),
         progress,
         metrics,
-        trace: Some(trace),
+        trace,
         series,
     }
 }

@@ -150,12 +150,16 @@ fn table_pb(comparison: Comparison) -> pb::ComparisonTable {
         .into(),
         columns: comparison.table.columns,
         run_ids: comparison.run_ids,
+        samples_per_column: comparison
+            .samples_per_column
+            .map_or(0, |n| u32::try_from(n).unwrap_or(u32::MAX)),
         rows: comparison
             .table
             .rows
             .into_iter()
             .map(|row| pb::TableRow {
                 metric: row.metric,
+                stat: row.stat.unwrap_or_default(),
                 label: row.label,
                 values: row
                     .values
@@ -358,8 +362,19 @@ impl pb::experiments_server::Experiments for GrpcApi {
                     },
                 )?),
             };
+            let monte_carlo =
+                match self.json_field("monte_carlo_json", &message.monte_carlo_json)? {
+                    None => None,
+                    Some(value) => Some(serde_path_to_error::deserialize(value).map_err(|e| {
+                        ServiceError::invalid(
+                            format!("monte_carlo_json{}", path_suffix(&e)),
+                            e.inner().to_string(),
+                        )
+                    })?),
+                };
             Ok::<_, ServiceError>(ExperimentRequest {
                 preset: optional(message.preset),
+                monte_carlo,
                 variant: optional(message.variant),
                 controller: optional(message.controller),
                 base: self.json_field("base_scenario_json", &message.base_scenario_json)?,
@@ -404,6 +419,8 @@ impl pb::experiments_server::Experiments for GrpcApi {
                 experiment_id: optional(message.experiment_id),
                 run_ids: message.run_ids,
                 units: optional(message.units),
+                paired: message.paired,
+                columns: message.columns,
             })
             .await
             .map_err(|error| match error {

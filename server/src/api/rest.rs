@@ -619,6 +619,13 @@ struct TableQuery {
 struct CompareQuery {
     /// Comma-separated run ids.
     runs: Option<String>,
+    /// A Monte Carlo experiment, for `paired`.
+    experiment: Option<String>,
+    /// true: the paired comparison of two columns of a Monte Carlo experiment (`experiment`,
+    /// `columns`): mean difference over common samples with its 95 % interval.
+    paired: Option<bool>,
+    /// Comma-separated column labels, e.g. `PID,MPC` (with `paired`).
+    columns: Option<String>,
     /// json (default) | csv | md
     #[param(pattern = "^(json|csv|md|markdown)$")]
     format: Option<String>,
@@ -631,6 +638,10 @@ struct CompareQuery {
 struct TableRowJson {
     /// Metric key (rmse_x, ...).
     metric: String,
+    /// Monte Carlo tables: mean | std | p5 | p50 | p95 | ci95 (the 95 % Student t half-width of
+    /// the mean), count, fraction; paired: mean, ci95, ci95_low, ci95_high, count.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    stat: Option<String>,
     /// Human label with units.
     label: String,
     /// One per column; null where a run lacks the metric.
@@ -642,7 +653,11 @@ struct TableRowJson {
 struct TableJson {
     units: String,
     columns: Vec<String>,
+    /// One per column; for a Monte Carlo experiment every run, column by column.
     run_ids: Vec<String>,
+    /// Monte Carlo experiments: samples per column.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    samples_per_column: Option<usize>,
     rows: Vec<TableRowJson>,
 }
 
@@ -662,12 +677,14 @@ fn table_response(comparison: Comparison, format: Format) -> Response {
             .into(),
             columns: comparison.table.columns,
             run_ids: comparison.run_ids,
+            samples_per_column: comparison.samples_per_column,
             rows: comparison
                 .table
                 .rows
                 .into_iter()
                 .map(|row| TableRowJson {
                     metric: row.metric,
+                    stat: row.stat,
                     label: row.label,
                     values: row
                         .values
@@ -698,8 +715,8 @@ async fn experiment_table(
     let comparison = service
         .comparison(ComparisonRequest {
             experiment_id: Some(id),
-            run_ids: Vec::new(),
             units: query.units,
+            ..Default::default()
         })
         .await?;
     Ok(table_response(comparison, format))
@@ -720,9 +737,11 @@ async fn compare(
     )?;
     let comparison = service
         .comparison(ComparisonRequest {
-            experiment_id: None,
+            experiment_id: query.experiment,
             run_ids: comma_list(query.runs.as_deref()),
             units: query.units,
+            paired: query.paired.unwrap_or(false),
+            columns: comma_list(query.columns.as_deref()),
         })
         .await?;
     Ok(table_response(comparison, format))

@@ -17,6 +17,10 @@ pub struct ComparisonRequest {
     pub experiment_id: Option<String>,
     pub run_ids: Vec<String>,
     pub units: Option<String>,
+    /// The paired comparison of two columns of a Monte Carlo experiment (named in `columns`).
+    pub paired: bool,
+    /// Column labels, for `paired`.
+    pub columns: Vec<String>,
 }
 
 impl Service {
@@ -29,7 +33,11 @@ impl Service {
         let name = request.name.clone().unwrap_or_default();
         request::validate_name(&name, "name")?;
         request::validate_tags(&request.tags, "tags")?;
-        let runs = request::resolve_experiment(&request, self.inner.config.max_experiment_runs)?;
+        let limits = request::ExperimentLimits {
+            max_runs: self.inner.config.max_experiment_runs,
+            max_samples: self.inner.config.max_monte_carlo_runs,
+        };
+        let runs = request::resolve_experiment(&request, limits)?;
         let experiment = NewExperiment {
             id: new_id("exp"),
             name: name.clone(),
@@ -152,6 +160,22 @@ impl Service {
                 .ok_or_else(|| ServiceError::invalid("units", "must be si or paper"))?,
         };
         let experiment_id = not_empty(request.experiment_id);
+        if let (Some(id), true) = (&experiment_id, request.run_ids.is_empty()) {
+            self.experiment_record(id).await?;
+            if let Some(spec) = self.monte_carlo_spec(id).await? {
+                let paired = request.paired.then_some(request.columns.as_slice());
+                return self.monte_carlo_comparison(id, &spec, units, paired).await;
+            }
+        }
+        if request.paired {
+            return Err(ServiceError::invalid(
+                "paired",
+                "needs experiment: the id of a Monte Carlo experiment",
+            ));
+        }
+        if !request.columns.is_empty() {
+            return Err(ServiceError::invalid("columns", "only with paired=true"));
+        }
         let columns: Vec<(String, String)> = match (experiment_id, request.run_ids.is_empty()) {
             (Some(_), false) => {
                 return Err(ServiceError::invalid(
@@ -211,6 +235,7 @@ impl Service {
             run_ids: columns.into_iter().map(|(id, _)| id).collect(),
             units,
             table,
+            samples_per_column: None,
         })
     }
 }

@@ -1,12 +1,13 @@
 //! The operations both APIs call, by noun: [`runs`] (submit, read, list, cancel, watch, metrics),
 //! [`traces`] (stored traces and controller series), [`experiments`] (batches and comparison
-//! tables), with the response structs in [`views`]. Requests become validated core types in
+//! tables; [`monte_carlo`] their statistics), with the response structs in [`views`]. Requests become validated core types in
 //! [`request`], once. The service knows the workers only through the [`Registry`] of runs they
 //! are simulating and the [`Telemetry`] they record into.
 
 mod error;
 pub mod events;
 mod experiments;
+mod monte_carlo;
 pub mod request;
 mod runs;
 mod traces;
@@ -20,6 +21,7 @@ use tokio::sync::{Notify, watch};
 pub use error::ServiceError;
 pub use events::{EventBus, RunEvent};
 pub use experiments::ComparisonRequest;
+pub use monte_carlo::SampleColumns;
 pub use request::{ExperimentRequest, RunOverride, RunRequest, Sweep, SweepParameter};
 pub use runs::ListRuns;
 pub use traces::{DecodedSeries, TraceRequest, TraceShape};

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
+use rovlab_sim::experiment::monte_carlo::MonteCarloSpec;
 use rovlab_sim::experiment::scenario::{merge_patch, scenario_from_value};
 use rovlab_sim::{Scenario, experiment::presets};
 
@@ -64,6 +65,15 @@ pub struct ExperimentRequest {
     pub runs: Option<Vec<RunOverride>>,
     /// A grid over numeric fields of the base: one run per combination.
     pub sweep: Option<Sweep>,
+    /// `{"runs": N, "seed": S, "vary": [...]}`: N samples of every column (suite controller, run
+    /// or grid point), the same N for each (common random numbers). Each sample has its own
+    /// scenario seed and, per `vary` entry, a value drawn for a JSON pointer into the scenario:
+    /// `{"path": "/payloads/0/shape/density_kg_m3", "distribution": "normal", "mean": 1000,
+    /// "std": 50}`, `uniform` (low, high), `log_normal` (mu, sigma of ln x), `choice` (values).
+    /// `keep_traces: K` stores the traces of the first K samples of each column only (default
+    /// all); metrics are kept for every run.
+    #[schema(value_type = Option<Object>)]
+    pub monte_carlo: Option<MonteCarloSpec>,
     pub name: Option<String>,
     #[serde(default)]
     pub tags: Vec<String>,
@@ -96,6 +106,8 @@ pub struct SweepParameter {
 #[derive(Debug, Clone)]
 pub struct ResolvedRun {
     pub label: String,
+    /// Store the run's trace (false for Monte Carlo samples beyond `keep_traces`).
+    pub keep_trace: bool,
     pub scenario: Scenario,
     /// Canonical JSON (keys sorted): what is stored and rerun.
     pub scenario_json: String,
@@ -111,6 +123,7 @@ impl ResolvedRun {
         let label = label.unwrap_or_else(|| scenario.controller_label());
         ResolvedRun {
             label,
+            keep_trace: true,
             scenario,
             scenario_json,
             scenario_hash,
@@ -266,8 +279,30 @@ pub fn validate_idempotency_key(key: &str) -> Result<(), ServiceError> {
     Ok(())
 }
 
-/// Expands an experiment into its validated runs, in column order.
+/// Caps on what one experiment may create (from the configuration).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ExperimentLimits {
+    /// Runs of one experiment, Monte Carlo samples included (G × N).
+    pub max_runs: usize,
+    /// Samples of one Monte Carlo experiment (N).
+    pub max_samples: usize,
+}
+
+/// Expands an experiment into its validated runs, in column order; with `monte_carlo`, each
+/// column's N samples in sample order (position = column · N + sample).
 pub fn resolve_experiment(
+    request: &ExperimentRequest,
+    limits: ExperimentLimits,
+) -> Result<Vec<ResolvedRun>, ServiceError> {
+    let columns = resolve_columns(request, limits.max_runs)?;
+    match &request.monte_carlo {
+        None => Ok(columns),
+        Some(spec) => resolve_monte_carlo(&columns, spec, request.sweep.as_ref(), limits),
+    }
+}
+
+/// The experiment without its Monte Carlo part: one run per column.
+fn resolve_columns(
     request: &ExperimentRequest,
     max_runs: usize,
 ) -> Result<Vec<ResolvedRun>, ServiceError> {
@@ -446,9 +481,80 @@ fn grid_size(sweep: &Sweep) -> String {
     }
 }
 
+/// Each column's N samples: its scenario with the sample's draws and seed, labelled
+/// `<column> #<sample>`. Paths are checked against every column's scenario.
+fn resolve_monte_carlo(
+    columns: &[ResolvedRun],
+    spec: &MonteCarloSpec,
+    sweep: Option<&Sweep>,
+    limits: ExperimentLimits,
+) -> Result<Vec<ResolvedRun>, ServiceError> {
+    let total = columns.len().checked_mul(spec.runs);
+    if total.is_none_or(|total| total > limits.max_runs) && spec.runs <= limits.max_samples {
+        return Err(ServiceError::invalid(
+            "monte_carlo.runs",
+            format!(
+                "{} columns × {} samples is more than {} runs per experiment",
+                columns.len(),
+                spec.runs,
+                limits.max_runs
+            ),
+        ));
+    }
+    let mut runs = Vec::with_capacity(columns.len() * spec.runs.min(limits.max_samples));
+    for column in columns {
+        let base = column.scenario.to_value();
+        let monte_carlo = spec
+            .validate(&base, limits.max_samples)
+            .map_err(|e| monte_carlo_error(e, columns.len(), &column.label))?;
+        if let Some(sweep) = sweep {
+            for (k, (path, _)) in monte_carlo.vary.iter().enumerate() {
+                if let Some(j) = sweep.parameters.iter().position(|p| &p.path == path) {
+                    return Err(ServiceError::invalid(
+                        format!("monte_carlo.vary[{k}].path"),
+                        format!("is swept by sweep.parameters[{j}]; vary it or sweep it, not both"),
+                    ));
+                }
+            }
+        }
+        let keep = spec.keep_traces.unwrap_or(spec.runs);
+        for sample in monte_carlo.samples() {
+            let mut value = base.clone();
+            sample.apply(&mut value);
+            let label = format!("{} {}", column.label, sample.label());
+            let scenario = scenario_from_value(value).map_err(|e| {
+                let e = e.within("scenario");
+                ServiceError::invalid(e.field, format!("{} (Monte Carlo sample {label})", e.rule))
+            })?;
+            let mut run = ResolvedRun::new(Some(label), scenario);
+            run.keep_trace = sample.index < keep;
+            runs.push(run);
+        }
+    }
+    Ok(runs)
+}
+
+/// A spec error under `monte_carlo`, saying which column's scenario broke it when there are several.
+fn monte_carlo_error(error: rovlab_sim::SpecError, columns: usize, label: &str) -> ServiceError {
+    let error = error.within("monte_carlo");
+    let rule = if columns > 1 && error.field.ends_with(".path") {
+        format!("{} (in the scenario of column {label})", error.rule)
+    } else {
+        error.rule
+    };
+    ServiceError::invalid(error.field, rule)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn limits(max_runs: usize) -> ExperimentLimits {
+        ExperimentLimits {
+            max_runs,
+            max_samples: 100,
+        }
+    }
 
     fn paper_request(controller: &str) -> RunRequest {
         RunRequest {
@@ -495,7 +601,7 @@ mod tests {
                 preset: Some("paper".into()),
                 ..Default::default()
             },
-            100,
+            limits(100),
         )
         .unwrap();
         let labels: Vec<_> = runs.iter().map(|r| r.label.as_str()).collect();
@@ -521,7 +627,7 @@ mod tests {
             }),
             ..Default::default()
         };
-        let runs = resolve_experiment(&request, 100).unwrap();
+        let runs = resolve_experiment(&request, limits(100)).unwrap();
         assert_eq!(runs.len(), 6);
         assert_eq!(runs[5].scenario.stability.max_position_error_m, 2.0);
         assert_eq!(runs[5].scenario.stability.max_tilt_rad, 0.7);
@@ -529,7 +635,7 @@ mod tests {
             runs[1].label,
             "/stability/max_position_error_m=1 /stability/max_tilt_rad=0.6"
         );
-        let too_many = resolve_experiment(&request, 5).unwrap_err();
+        let too_many = resolve_experiment(&request, limits(5)).unwrap_err();
         assert_eq!(too_many.field(), Some("sweep.parameters"));
     }
 
@@ -548,8 +654,11 @@ mod tests {
             path: "/controller/kp/0".into(),
             values,
         };
-        let error =
-            resolve_experiment(&paper_sweep(vec![kp(vec![1.0]), kp(vec![3.0])]), 100).unwrap_err();
+        let error = resolve_experiment(
+            &paper_sweep(vec![kp(vec![1.0]), kp(vec![3.0])]),
+            limits(100),
+        )
+        .unwrap_err();
         assert_eq!(error.field(), Some("sweep.parameters[1].path"), "{error}");
         assert!(error.to_string().contains("sweep.parameters[0]"), "{error}");
     }
@@ -565,17 +674,123 @@ mod tests {
             })
             .collect();
         let mut request = paper_sweep(parameters);
-        let error = resolve_experiment(&request, 1000).unwrap_err();
+        let error = resolve_experiment(&request, limits(1000)).unwrap_err();
         let message = error.to_string();
         assert_eq!(error.field(), Some("sweep.parameters"), "{message}");
         assert!(!message.contains(&usize::MAX.to_string()), "{message}");
         // 400^8 = 6.5536e20 combinations.
         assert!(message.contains("about 10^20 combinations"), "{message}");
         request.sweep.as_mut().unwrap().parameters.truncate(2);
-        let message = resolve_experiment(&request, 1000).unwrap_err().to_string();
+        let message = resolve_experiment(&request, limits(1000))
+            .unwrap_err()
+            .to_string();
         assert!(
             message.contains("the grid has 160000 combinations"),
             "{message}"
+        );
+    }
+
+    fn monte_carlo(runs: usize, vary: serde_json::Value) -> MonteCarloSpec {
+        serde_json::from_value(serde_json::json!({"runs": runs, "seed": 11, "vary": vary})).unwrap()
+    }
+
+    fn density(std: f64) -> serde_json::Value {
+        serde_json::json!([{"path": "/payloads/0/shape/density_kg_m3", "distribution": "normal",
+                            "mean": 1200.0, "std": std}])
+    }
+
+    #[test]
+    fn a_monte_carlo_suite_gives_every_controller_the_same_samples() {
+        let request = ExperimentRequest {
+            preset: Some("paper".into()),
+            monte_carlo: Some(monte_carlo(4, density(50.0))),
+            ..Default::default()
+        };
+        let runs = resolve_experiment(&request, limits(100)).unwrap();
+        assert_eq!(runs.len(), 5 * 4);
+        assert_eq!(runs[0].label, "PID #0");
+        assert_eq!(runs[7].label, "MF-HOSMC #3");
+        let density_of = |run: &ResolvedRun| {
+            run.scenario.to_value()["payloads"][0]["shape"]["density_kg_m3"]
+                .as_f64()
+                .unwrap()
+        };
+        for sample in 0..4 {
+            let first = density_of(&runs[sample]);
+            for column in 1..5 {
+                assert_eq!(density_of(&runs[column * 4 + sample]), first, "CRN");
+            }
+        }
+        assert_ne!(density_of(&runs[0]), density_of(&runs[1]));
+        assert!(runs.iter().all(|run| run.keep_trace));
+    }
+
+    #[test]
+    fn monte_carlo_over_a_sweep_labels_grid_point_and_sample_and_keeps_few_traces() {
+        let mut request = paper_sweep(vec![SweepParameter {
+            path: "/controller/kp/2".into(),
+            values: vec![100.0, 200.0],
+        }]);
+        let mut spec = monte_carlo(3, density(10.0));
+        spec.keep_traces = Some(1);
+        request.monte_carlo = Some(spec);
+        let runs = resolve_experiment(&request, limits(100)).unwrap();
+        let labels: Vec<_> = runs.iter().map(|r| r.label.as_str()).collect();
+        assert_eq!(labels[0], "/controller/kp/2=100 #0");
+        assert_eq!(labels[5], "/controller/kp/2=200 #2");
+        let kept: Vec<bool> = runs.iter().map(|r| r.keep_trace).collect();
+        assert_eq!(kept, [true, false, false, true, false, false]);
+    }
+
+    #[test]
+    fn monte_carlo_limits_and_fields_are_named() {
+        let field = |request: &ExperimentRequest, max_runs: usize| {
+            resolve_experiment(request, limits(max_runs))
+                .unwrap_err()
+                .field()
+                .map(str::to_string)
+        };
+        let mut request = ExperimentRequest {
+            preset: Some("paper".into()),
+            monte_carlo: Some(monte_carlo(101, density(1.0))),
+            ..Default::default()
+        };
+        assert_eq!(
+            field(&request, 1000).as_deref(),
+            Some("monte_carlo.runs"),
+            "N cap"
+        );
+        request.monte_carlo = Some(monte_carlo(30, density(1.0)));
+        assert_eq!(
+            field(&request, 100).as_deref(),
+            Some("monte_carlo.runs"),
+            "G×N cap"
+        );
+        request.monte_carlo = Some(monte_carlo(3, density(-1.0)));
+        assert_eq!(
+            field(&request, 100).as_deref(),
+            Some("monte_carlo.vary[0].std")
+        );
+        // A path into PID's gains does not exist in the other controllers' scenarios.
+        request.monte_carlo = Some(monte_carlo(
+            3,
+            serde_json::json!([{"path": "/controller/kp/0", "distribution": "uniform",
+                                "low": 1.0, "high": 2.0}]),
+        ));
+        let error = resolve_experiment(&request, limits(100)).unwrap_err();
+        assert_eq!(error.field(), Some("monte_carlo.vary[0].path"));
+        assert!(
+            error.to_string().contains("in the scenario of column MPC"),
+            "{error}"
+        );
+        let mut swept = paper_sweep(vec![SweepParameter {
+            path: "/payloads/0/shape/density_kg_m3".into(),
+            values: vec![1000.0],
+        }]);
+        swept.monte_carlo = Some(monte_carlo(2, density(1.0)));
+        assert_eq!(
+            field(&swept, 100).as_deref(),
+            Some("monte_carlo.vary[0].path")
         );
     }
 }

@@ -46,6 +46,7 @@ impl Service {
             duration_s: resolved.scenario.duration_s(),
             idempotency_key: None,
             request_hash: None,
+            keep_trace: resolved.keep_trace,
         }
     }
 

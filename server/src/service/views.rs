@@ -143,7 +143,10 @@ pub struct SeriesData {
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Comparison {
+    /// One per column; for a Monte Carlo experiment every run, column by column.
     pub run_ids: Vec<String>,
     pub units: Units,
     pub table: ComparisonTable,
+    /// Samples per column of a Monte Carlo experiment (its rows carry a `stat`).
+    pub samples_per_column: Option<usize>,
 }

@@ -67,6 +67,7 @@ fn new_run(id: &str) -> NewRun {
         duration_s: 70.0,
         idempotency_key: None,
         request_hash: None,
+        keep_trace: true,
     }
 }
 

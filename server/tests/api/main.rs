@@ -8,6 +8,7 @@ mod grpc;
 mod health;
 mod helpers;
 mod hostile;
+mod monte_carlo;
 mod runs;
 mod series;
 mod validation;

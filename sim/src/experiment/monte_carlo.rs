@@ -42,6 +42,10 @@ pub struct MonteCarloSpec {
     /// Parameters drawn per sample; may be empty (then samples differ only in their seed).
     #[serde(default)]
     pub vary: Vec<Variation>,
+    /// For the service: store the traces of the first K samples of each column only (metrics
+    /// are kept for all); `None` keeps every trace.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keep_traces: Option<usize>,
 }
 
 /// One drawn parameter: a JSON pointer into the scenario and its distribution. Only the fields
@@ -366,6 +370,7 @@ mod tests {
             runs: 10_000,
             seed: 7,
             vary,
+            keep_traces: None,
         }
     }
 
@@ -593,6 +598,7 @@ mod tests {
             runs: 1,
             seed: 1,
             vary: vec![normal("/seed", 1.0, 1.0)],
+            keep_traces: None,
         };
         assert_eq!(
             drawn_seed.validate(&seed, 10).unwrap_err().field,

@@ -34,6 +34,14 @@ fn summarised_metrics(units: Units) -> Vec<(String, String)> {
         .collect()
 }
 
+/// The metrics a Monte Carlo table reads: Table 1's, `unstable` included.
+pub fn sampled_metrics() -> Vec<String> {
+    table_one_rows()
+        .into_iter()
+        .map(|(metric, _, _)| metric)
+        .collect()
+}
+
 fn finite(value: f64) -> Option<f64> {
     value.is_finite().then_some(value)
 }
