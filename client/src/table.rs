@@ -164,6 +164,27 @@ mod tests {
     }
 
     #[test]
+    fn a_monte_carlo_table_shows_its_statistic_in_every_format() {
+        let mut table = two_runs();
+        table.rows.truncate(1);
+        table.rows[0].stat = "p95".into();
+        let md = format_table(&table, TableFormat::Md);
+        assert!(
+            md.starts_with("| metric | stat | PID | MF-HOSMC |\n|---|---|---:|"),
+            "{md}"
+        );
+        assert!(md.contains("| RMSE x (m) | p95 | 3.525 |"), "{md}");
+        let csv = format_table(&table, TableFormat::Csv);
+        assert!(
+            csv.starts_with("metric,stat,PID,MF-HOSMC\nrmse_x,p95,3.525,"),
+            "{csv}"
+        );
+        let json = format_table(&table, TableFormat::Json);
+        assert!(json.contains("\"stat\": \"p95\""), "{json}");
+        assert!(!format_table(&two_runs(), TableFormat::Json).contains("stat"));
+    }
+
+    #[test]
     fn markdown_has_a_column_per_run_and_a_dash_for_missing_metrics() {
         let text = format_table(&two_runs(), TableFormat::Md);
         assert!(text.starts_with("| metric | PID | MF-HOSMC |\n|---|---:|---:|\n"));

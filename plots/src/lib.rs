@@ -1,6 +1,8 @@
 //! Figures of rovlab runs as SVG: Figures 6-8 of the paper (displacement, tracking error and
 //! thrust per thruster), and for MPC/AMPC runs the solve time per step and the identified
 //! parameters, for one run or overlaid for several (one colour per controller, with a legend).
+//! For Monte Carlo experiments, [`sampled`] draws median-and-band trajectories, distributions
+//! per metric and the error-against-effort trade-off.
 //!
 //! Pure: no I/O, no clock. The input is trace columns by name ([`RunSeries`]); the output is an
 //! SVG document as a `String`. Long traces are reduced for drawing by min/max per pixel column
@@ -28,6 +30,7 @@ mod figure;
 mod options;
 mod palette;
 mod panels;
+pub mod sampled;
 mod series;
 
 pub use downsample::downsample_min_max;

@@ -141,6 +141,7 @@ pub async fn run(
     let router = layered(
         api::rest::router(service.clone())
             .merge(api::figures::router(service.clone()))
+            .merge(api::sampled_figures::router(service.clone()))
             .merge(api::dashboard::router())
             .merge(grpc.router.clone()),
     );

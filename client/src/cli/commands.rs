@@ -42,12 +42,54 @@ fn check_json(text: &str, source: &str) -> anyhow::Result<()> {
 
 /// `--overrides` is inline JSON, or `@FILE`.
 fn overrides_json(argument: &str) -> anyhow::Result<String> {
+    inline_or_file(argument, "--overrides")
+}
+
+/// A JSON argument given inline or as `@FILE`.
+fn inline_or_file(argument: &str, flag: &str) -> anyhow::Result<String> {
     match argument.strip_prefix('@') {
         Some(path) => read_json(Path::new(path)),
         None => {
-            check_json(argument, "--overrides")?;
+            check_json(argument, flag)?;
             Ok(argument.to_owned())
         }
+    }
+}
+
+/// Runs beyond which an experiment is followed with one bar counting ended runs.
+const MOST_BARS: usize = 12;
+
+/// Follows many runs with one bar of ended runs, polling the experiment; true if all are done.
+async fn follow_count(client: &Client, experiment_id: &str, runs: usize) -> anyhow::Result<bool> {
+    let bar = indicatif::ProgressBar::new(runs as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{prefix:>12} [{bar:32}] {pos}/{len} runs {msg}")
+            .expect("the template is valid")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix("experiment");
+    loop {
+        let experiment = client.experiment(experiment_id).await?;
+        let status = |run: &pb::ExperimentRun| run.status();
+        let ended = experiment
+            .runs
+            .iter()
+            .filter(|run| {
+                matches!(
+                    status(run),
+                    pb::RunStatus::Done | pb::RunStatus::Failed | pb::RunStatus::Cancelled
+                )
+            })
+            .count();
+        bar.set_position(ended as u64);
+        if ended == experiment.runs.len() {
+            bar.finish();
+            return Ok(experiment
+                .runs
+                .iter()
+                .all(|run| status(run) == pb::RunStatus::Done));
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(250)).await;
     }
 }
 
@@ -122,6 +164,12 @@ pub async fn paper(client: &Client, arguments: PaperArgs) -> anyhow::Result<Exit
             variant: arguments.variant.unwrap_or_default(),
             name: arguments.name.unwrap_or_default(),
             tags: arguments.tags,
+            monte_carlo_json: arguments
+                .monte_carlo
+                .as_deref()
+                .map(|spec| inline_or_file(spec, "--monte-carlo"))
+                .transpose()?
+                .unwrap_or_default(),
             ..pb::SubmitExperimentRequest::default()
         })
         .await?;
@@ -130,6 +178,18 @@ pub async fn paper(client: &Client, arguments: PaperArgs) -> anyhow::Result<Exit
         response.id,
         response.run_ids.len()
     );
+    if response.run_ids.len() > MOST_BARS {
+        let all_done = follow_count(client, &response.id, response.run_ids.len()).await?;
+        let table = client
+            .comparison(&Comparison::Experiment(response.id), arguments.units)
+            .await?;
+        print(&format_table(&table, arguments.format))?;
+        return Ok(if all_done {
+            ExitCode::SUCCESS
+        } else {
+            ExitCode::FAILURE
+        });
+    }
     let experiment = client.experiment(&response.id).await?;
     let label_of = |id: &str| {
         experiment

@@ -28,8 +28,8 @@ pub enum Command {
     /// Queue one run from a scenario file (the JSON of `rovlab-sim preset`) or a preset; prints
     /// its id.
     Submit(SubmitArgs),
-    /// Queue the Table-1 suite (PID, MF-HOSMC, MF-HOSMC-AW, MPC, AMPC), follow every run, then
-    /// print the comparison table.
+    /// Queue the Table-1 suite (PID, MF-HOSMC, MF-HOSMC-AW, MPC, AMPC), optionally as a Monte
+    /// Carlo experiment, follow every run, then print the comparison table.
     Paper(PaperArgs),
     /// List runs, newest first.
     Runs(RunsArgs),
@@ -83,6 +83,10 @@ pub struct PaperArgs {
     /// "text" (the paper's text, the default) or "authors" (the authors' implementation).
     #[arg(long)]
     pub variant: Option<String>,
+    /// A Monte Carlo spec, inline JSON or @FILE: `{"runs": N, "seed": S, "vary": [...]}`. Every
+    /// controller runs the same N samples; the table shows mean, std, p5, p50, p95 and ci95.
+    #[arg(long, value_name = "JSON|@FILE")]
+    pub monte_carlo: Option<String>,
     /// A name for the experiment.
     #[arg(long)]
     pub name: Option<String>,

@@ -199,6 +199,11 @@ pub(crate) async fn experiment_figure(
     let figure = parse_figure(&file)?;
     let options = params.options()?;
     let experiment = state.service.get_experiment(&id).await?;
+    if let Some(bands) =
+        super::sampled_figures::band_figure(&state.service, &id, figure, &options).await?
+    {
+        return Ok(bands);
+    }
     let mut loaded = Vec::with_capacity(experiment.runs.len());
     for member in &experiment.runs {
         if state.service.trace_shape(&member.id).await?.is_none() {

@@ -7,6 +7,7 @@ pub mod figures;
 pub mod grpc;
 pub mod rate_limit;
 pub mod rest;
+pub mod sampled_figures;
 
 use std::convert::Infallible;
 

@@ -101,6 +101,20 @@ impl Service {
         })
     }
 
+    /// A Monte Carlo experiment's columns and the Table-1 metrics of its runs (by run id);
+    /// `None` for an experiment without `monte_carlo`.
+    pub async fn samples(
+        &self,
+        experiment_id: &str,
+    ) -> Result<Option<(SampleColumns, HashMap<String, Metrics>)>, ServiceError> {
+        let Some(spec) = self.monte_carlo_spec(experiment_id).await? else {
+            return Ok(None);
+        };
+        let columns = self.sample_columns(experiment_id, spec.runs).await?;
+        let metrics = self.sampled_metrics(experiment_id).await?;
+        Ok(Some((columns, metrics)))
+    }
+
     /// Table-1 metrics of every run of an experiment, by run id (one query).
     async fn sampled_metrics(
         &self,

@@ -215,6 +215,48 @@ async fn a_monte_carlo_experiment_tabulates_statistics_over_common_samples() {
     let high = row(&paired, "rmse_z", "ci95_high")[2].as_f64().unwrap();
     assert!(low < mean && mean < high);
 
+    // Figures: bands over the samples with traces, a box per metric, the trade-off scatter.
+    for figure in ["displacement", "error"] {
+        let response = app
+            .get(&format!("/v1/experiments/{id}/figures/{figure}.svg"))
+            .await;
+        assert_eq!(response.status(), 200, "{figure}");
+        let svg = response.text().await.unwrap();
+        assert!(svg.contains("(Monte Carlo)"), "{figure}");
+        assert!(
+            svg.contains("over ≥ 2 samples"),
+            "keep_traces = 2: {figure}"
+        );
+    }
+    let response = app
+        .get(&format!(
+            "/v1/experiments/{id}/figures/distribution/rmse_z.svg"
+        ))
+        .await;
+    assert_eq!(response.status(), 200);
+    let svg = response.text().await.unwrap();
+    assert_eq!(
+        svg.matches("<circle").count(),
+        2 * SAMPLES,
+        "a dot per sample"
+    );
+    let response = app
+        .get(&format!("/v1/experiments/{id}/figures/tradeoff.svg"))
+        .await;
+    assert_eq!(response.status(), 200);
+    let svg = response.text().await.unwrap();
+    assert_eq!(
+        svg.matches("<circle").count(),
+        2 * SAMPLES,
+        "a dot per sample"
+    );
+    let response = app
+        .get(&format!(
+            "/v1/experiments/{id}/figures/distribution/speed.svg"
+        ))
+        .await;
+    assert_problem(response, 422, "metric").await;
+
     // Traces are kept for the first two samples of each column only; metrics for all.
     let kept = app
         .get(&format!("/v1/runs/{}/trace?channels=t,z", run_ids[1]))
@@ -346,8 +388,12 @@ async fn every_monte_carlo_field_is_validated_by_name() {
             .unwrap()
             .contains("Monte Carlo sample PID #0")
     );
-    // paired=true needs a Monte Carlo experiment and two of its columns.
+    // paired=true and the sample figures need a Monte Carlo experiment.
     let (id, _) = submit(&app, &json!({"preset": "paper"})).await;
+    let response = app
+        .get(&format!("/v1/experiments/{id}/figures/tradeoff.svg"))
+        .await;
+    assert_problem(response, 422, "id").await;
     let response = app
         .get(&format!(
             "/v1/compare?experiment={id}&paired=true&columns=PID,MPC"
@@ -367,4 +413,79 @@ async fn every_monte_carlo_field_is_validated_by_name() {
         ))
         .await;
     assert_problem(response, 422, "columns").await;
+}
+
+#[tokio::test]
+async fn grpc_submits_a_monte_carlo_experiment_and_reads_its_statistics() {
+    use rovlab_server::pb;
+
+    let app = spawn_app().await;
+    let mut grpc = app.grpc().await;
+    let body = experiment(3);
+    let submitted = grpc
+        .submit_experiment(pb::SubmitExperimentRequest {
+            preset: "paper".into(),
+            controller: "pid".into(),
+            runs_json: body["runs"].to_string(),
+            monte_carlo_json: body["monte_carlo"].to_string(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(submitted.run_ids.len(), 2 * SAMPLES);
+    wait_done(&app, &submitted.id).await;
+    let table = grpc
+        .get_comparison(pb::GetComparisonRequest {
+            experiment_id: submitted.id.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(table.samples_per_column, SAMPLES as u32);
+    let stats: Vec<&str> = table
+        .rows
+        .iter()
+        .filter(|r| r.metric == "rmse_x")
+        .map(|r| r.stat.as_str())
+        .collect();
+    assert_eq!(stats, ["mean", "std", "p5", "p50", "p95", "ci95"]);
+    let rest = app
+        .get_json(&format!("/v1/experiments/{}/table", submitted.id))
+        .await;
+    assert_eq!(
+        row(&rest, "rmse_x", "p50")[1].as_f64().unwrap(),
+        table
+            .rows
+            .iter()
+            .find(|r| r.metric == "rmse_x" && r.stat == "p50")
+            .unwrap()
+            .values[1]
+    );
+    let paired = grpc
+        .get_comparison(pb::GetComparisonRequest {
+            experiment_id: submitted.id,
+            paired: true,
+            columns: vec!["PID".into(), "PID-soft".into()],
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(paired.columns.len(), 3);
+    let bad = grpc
+        .submit_experiment(pb::SubmitExperimentRequest {
+            preset: "paper".into(),
+            monte_carlo_json: r#"{"runs": 2, "seed": 1, "vary": [{"path": "/x", "distribution": "beta"}]}"#.into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), tonic::Code::InvalidArgument);
+    assert!(
+        bad.message().contains("monte_carlo.vary[0].path"),
+        "{}",
+        bad.message()
+    );
 }
