@@ -504,6 +504,12 @@ fn resolve_monte_carlo(
     let mut runs = Vec::with_capacity(columns.len() * spec.runs.min(limits.max_samples));
     for column in columns {
         let base = column.scenario.to_value();
+        if spec.vary.is_empty() && base.get("seed").is_none() {
+            return Err(ServiceError::invalid(
+                "monte_carlo.vary",
+                "must draw at least one parameter: this scenario has no seed, so samples without draws would all be the same",
+            ));
+        }
         let monte_carlo = spec
             .validate(&base, limits.max_samples)
             .map_err(|e| monte_carlo_error(e, columns.len(), &column.label))?;
@@ -766,6 +772,20 @@ mod tests {
             Some("monte_carlo.runs"),
             "G×N cap"
         );
+        // Without draws, samples differ only in their seed: refused where a scenario has none.
+        request.monte_carlo = Some(monte_carlo(3, serde_json::json!([])));
+        let seeded = resolve_run(&paper_request("pid"))
+            .unwrap()
+            .scenario
+            .to_value()
+            .get("seed")
+            .is_some();
+        let result = resolve_experiment(&request, limits(100));
+        if seeded {
+            assert!(result.is_ok());
+        } else {
+            assert_eq!(result.unwrap_err().field(), Some("monte_carlo.vary"));
+        }
         request.monte_carlo = Some(monte_carlo(3, density(-1.0)));
         assert_eq!(
             field(&request, 100).as_deref(),
