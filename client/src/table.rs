@@ -48,6 +48,15 @@ fn has_stats(table: &pb::ComparisonTable) -> bool {
     table.rows.iter().any(|row| !row.stat.is_empty())
 }
 
+/// A cell of `metric`: `unstable` reads `yes`/`no` as in the server's table.
+fn metric_cell(metric: &str, value: f64) -> String {
+    if metric == "unstable" && !value.is_nan() {
+        if value != 0.0 { "yes" } else { "no" }.to_owned()
+    } else {
+        cell(value)
+    }
+}
+
 fn markdown(table: &pb::ComparisonTable) -> String {
     let stats = has_stats(table);
     let mut out = String::new();
@@ -73,7 +82,12 @@ fn markdown(table: &pb::ComparisonTable) -> String {
             out.push_str(&format!(" {} |", row.stat));
         }
         for value in &row.values {
-            out.push_str(&format!(" {} |", cell(*value)));
+            let text = if row.stat.is_empty() {
+                metric_cell(&row.metric, *value)
+            } else {
+                cell(*value)
+            };
+            out.push_str(&format!(" {text} |"));
         }
         out.push('\n');
     }
@@ -190,6 +204,27 @@ mod tests {
         assert!(text.starts_with("| metric | PID | MF-HOSMC |\n|---|---:|---:|\n"));
         assert!(text.contains("| RMSE x (m) | 3.525 | 0.235 |"));
         assert!(text.contains("| mpc_solve_seconds_p99 | — | 1.500e-4 |"));
+    }
+
+    #[test]
+    fn the_unstable_row_reads_yes_or_no_as_on_the_server() {
+        let mut table = two_runs();
+        table.rows.push(pb::TableRow {
+            metric: "unstable".into(),
+            values: vec![0.0, 1.0],
+            label: "Unstable?".into(),
+            stat: String::new(),
+        });
+        let text = format_table(&table, TableFormat::Md);
+        assert!(text.contains("| Unstable? | no | yes |"), "{text}");
+        // A Monte Carlo table's unstable fraction is a number.
+        table.rows.last_mut().unwrap().stat = "fraction".into();
+        table.rows.last_mut().unwrap().values = vec![0.0, 0.25];
+        let text = format_table(&table, TableFormat::Md);
+        assert!(
+            text.contains("| Unstable? | fraction | 0.000 | 0.250 |"),
+            "{text}"
+        );
     }
 
     #[test]

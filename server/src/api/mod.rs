@@ -8,6 +8,7 @@ pub mod grpc;
 pub mod rate_limit;
 pub mod rest;
 pub mod sampled_figures;
+pub mod serve;
 
 use std::convert::Infallible;
 
