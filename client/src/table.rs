@@ -44,6 +44,11 @@ fn cell(value: f64) -> String {
     }
 }
 
+/// A Monte Carlo table: its rows carry a statistic (`mean`, `p95`, ...), shown in its own column.
+fn has_stats(table: &pb::ComparisonTable) -> bool {
+    table.rows.iter().any(|row| !row.stat.is_empty())
+}
+
 /// A cell of `metric`: `unstable` reads `yes`/`no` as in the server's table.
 fn metric_cell(metric: &str, value: f64) -> String {
     if metric == "unstable" && !value.is_nan() {
@@ -54,12 +59,17 @@ fn metric_cell(metric: &str, value: f64) -> String {
 }
 
 fn markdown(table: &pb::ComparisonTable) -> String {
+    let stats = has_stats(table);
     let mut out = String::new();
-    out.push_str("| metric |");
+    out.push_str(if stats {
+        "| metric | stat |"
+    } else {
+        "| metric |"
+    });
     for column in &table.columns {
         out.push_str(&format!(" {} |", column.replace('|', "\\|")));
     }
-    out.push_str("\n|---|");
+    out.push_str(if stats { "\n|---|---|" } else { "\n|---|" });
     out.push_str(&"---:|".repeat(table.columns.len()));
     out.push('\n');
     for row in &table.rows {
@@ -69,8 +79,16 @@ fn markdown(table: &pb::ComparisonTable) -> String {
             &row.label
         };
         out.push_str(&format!("| {} |", name.replace('|', "\\|")));
+        if stats {
+            out.push_str(&format!(" {} |", row.stat));
+        }
         for value in &row.values {
-            out.push_str(&format!(" {} |", metric_cell(&row.metric, *value)));
+            let text = if row.stat.is_empty() {
+                metric_cell(&row.metric, *value)
+            } else {
+                cell(*value)
+            };
+            out.push_str(&format!(" {text} |"));
         }
         out.push('\n');
     }
@@ -93,7 +111,8 @@ fn csv_field(text: &str) -> String {
 }
 
 fn csv(table: &pb::ComparisonTable) -> String {
-    let mut out = String::from("metric");
+    let stats = has_stats(table);
+    let mut out = String::from(if stats { "metric,stat" } else { "metric" });
     for column in &table.columns {
         out.push(',');
         out.push_str(&csv_field(column));
@@ -101,6 +120,10 @@ fn csv(table: &pb::ComparisonTable) -> String {
     out.push('\n');
     for row in &table.rows {
         out.push_str(&csv_field(&row.metric));
+        if stats {
+            out.push(',');
+            out.push_str(&csv_field(&row.stat));
+        }
         for value in &row.values {
             out.push(',');
             if !value.is_nan() {
@@ -123,11 +146,17 @@ fn json(table: &pb::ComparisonTable) -> serde_json::Value {
         "run_ids": table.run_ids,
         "unfinished_run_ids": table.unfinished_run_ids,
         "units": table.units,
-        "rows": table.rows.iter().map(|row| serde_json::json!({
-            "metric": row.metric,
-            "label": row.label,
-            "values": row.values.iter().map(number).collect::<Vec<_>>(),
-        })).collect::<Vec<_>>(),
+        "rows": table.rows.iter().map(|row| {
+            let mut json = serde_json::json!({
+                "metric": row.metric,
+                "label": row.label,
+                "values": row.values.iter().map(number).collect::<Vec<_>>(),
+            });
+            if !row.stat.is_empty() {
+                json["stat"] = row.stat.clone().into();
+            }
+            json
+        }).collect::<Vec<_>>(),
     })
 }
 
@@ -144,16 +173,39 @@ mod tests {
                     metric: "rmse_x".into(),
                     values: vec![3.525, 0.235],
                     label: "RMSE x (m)".into(),
+                    stat: String::new(),
                 },
                 pb::TableRow {
                     metric: "mpc_solve_seconds_p99".into(),
                     values: vec![f64::NAN, 1.5e-4],
                     label: String::new(),
+                    stat: String::new(),
                 },
             ],
             units: "si".into(),
             ..pb::ComparisonTable::default()
         }
+    }
+
+    #[test]
+    fn a_monte_carlo_table_shows_its_statistic_in_every_format() {
+        let mut table = two_runs();
+        table.rows.truncate(1);
+        table.rows[0].stat = "p95".into();
+        let md = format_table(&table, TableFormat::Md);
+        assert!(
+            md.starts_with("| metric | stat | PID | MF-HOSMC |\n|---|---|---:|"),
+            "{md}"
+        );
+        assert!(md.contains("| RMSE x (m) | p95 | 3.525 |"), "{md}");
+        let csv = format_table(&table, TableFormat::Csv);
+        assert!(
+            csv.starts_with("metric,stat,PID,MF-HOSMC\nrmse_x,p95,3.525,"),
+            "{csv}"
+        );
+        let json = format_table(&table, TableFormat::Json);
+        assert!(json.contains("\"stat\": \"p95\""), "{json}");
+        assert!(!format_table(&two_runs(), TableFormat::Json).contains("stat"));
     }
 
     #[test]
@@ -171,9 +223,18 @@ mod tests {
             metric: "unstable".into(),
             values: vec![0.0, 1.0],
             label: "Unstable?".into(),
+            stat: String::new(),
         });
         let text = format_table(&table, TableFormat::Md);
         assert!(text.contains("| Unstable? | no | yes |"), "{text}");
+        // A Monte Carlo table's unstable fraction is a number.
+        table.rows.last_mut().unwrap().stat = "fraction".into();
+        table.rows.last_mut().unwrap().values = vec![0.0, 0.25];
+        let text = format_table(&table, TableFormat::Md);
+        assert!(
+            text.contains("| Unstable? | fraction | 0.000 | 0.250 |"),
+            "{text}"
+        );
     }
 
     #[test]

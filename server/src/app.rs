@@ -269,6 +269,7 @@ fn serve_all(
         api::rest::router(service.clone())
             .merge(api::figures::router(service.clone()))
             .merge(api::edits::router(service.clone()))
+            .merge(api::sampled_figures::router(service.clone()))
             .merge(api::dashboard::router())
             .merge(grpc.router.clone()),
         &guard,

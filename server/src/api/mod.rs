@@ -10,6 +10,7 @@ pub mod grpc;
 mod grpc_edits;
 pub mod rate_limit;
 pub mod rest;
+pub mod sampled_figures;
 pub mod serve;
 pub mod trace_body;
 

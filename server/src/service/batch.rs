@@ -16,6 +16,8 @@ pub struct BatchLimits {
     pub max_runs: usize,
     pub max_trace_points: usize,
     pub max_stored_bytes: usize,
+    /// Samples of one Monte Carlo experiment (N).
+    pub max_samples: usize,
 }
 
 /// One run of a batch, without its scenario (that is the base with `patch`, or `scenario_json`
@@ -29,6 +31,8 @@ pub struct BatchRun {
     /// Empty when `patch` is given.
     pub scenario_json: String,
     pub patch: Option<String>,
+    /// Store the trace (false for Monte Carlo samples beyond `keep_traces`).
+    pub keep_trace: bool,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -59,7 +63,7 @@ pub fn expand(
     let mut batch = Batch::default();
     let mut base: Option<Value> = None;
     let mut stored_bytes = request_bytes;
-    request::for_each_experiment_run(request, limits.max_runs, &mut |run: ResolvedRun| {
+    for_each_run(request, limits, &mut |run: ResolvedRun| {
         let index = batch.runs.len();
         let context = format!(" (run {index}, {})", run.label);
         limits::check_trace_points(&run.scenario, limits.max_trace_points, &context)?;
@@ -87,10 +91,32 @@ pub fn expand(
                 run.scenario_json
             },
             scenario_hash: run.scenario_hash,
+            keep_trace: run.keep_trace,
             label: run.label,
             patch,
         });
         Ok(())
     })?;
     Ok(batch)
+}
+
+/// Hands every run of `request` to `emit`, in column order. A Monte Carlo experiment is resolved
+/// whole first (its samples are drawn per column, G × N capped by `max_runs`); any other batch is
+/// expanded one run at a time.
+fn for_each_run(
+    request: &ExperimentRequest,
+    limits: BatchLimits,
+    emit: &mut dyn FnMut(ResolvedRun) -> Result<(), ServiceError>,
+) -> Result<(), ServiceError> {
+    if request.monte_carlo.is_none() {
+        return request::for_each_experiment_run(request, limits.max_runs, emit);
+    }
+    let experiment_limits = request::ExperimentLimits {
+        max_runs: limits.max_runs,
+        max_samples: limits.max_samples,
+    };
+    for run in request::resolve_experiment(request, experiment_limits)? {
+        emit(run)?;
+    }
+    Ok(())
 }

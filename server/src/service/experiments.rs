@@ -20,6 +20,10 @@ pub struct ComparisonRequest {
     pub experiment_id: Option<String>,
     pub run_ids: Vec<String>,
     pub units: Option<String>,
+    /// The paired comparison of two columns of a Monte Carlo experiment (named in `columns`).
+    pub paired: bool,
+    /// Column labels, for `paired`.
+    pub columns: Vec<String>,
 }
 
 impl Service {
@@ -43,6 +47,7 @@ impl Service {
             max_runs: config.max_experiment_runs,
             max_trace_points: config.max_trace_points,
             max_stored_bytes: config.max_request_stored_bytes,
+            max_samples: config.max_monte_carlo_runs,
         };
         let request_bytes = request_json.len();
         let (request, batch) = limits::blocking(move || {
@@ -129,6 +134,7 @@ impl Service {
             duration_s: run.duration_s,
             idempotency_key: None,
             request_hash: None,
+            keep_trace: run.keep_trace,
         }
     }
 
@@ -217,6 +223,22 @@ impl Service {
                 .ok_or_else(|| ServiceError::invalid("units", "must be si or paper"))?,
         };
         let experiment_id = not_empty(request.experiment_id);
+        if let (Some(id), true) = (&experiment_id, request.run_ids.is_empty()) {
+            self.experiment_record(id).await?;
+            if let Some(spec) = self.monte_carlo_spec(id).await? {
+                let paired = request.paired.then_some(request.columns.as_slice());
+                return self.monte_carlo_comparison(id, &spec, units, paired).await;
+            }
+        }
+        if request.paired {
+            return Err(ServiceError::invalid(
+                "paired",
+                "needs experiment: the id of a Monte Carlo experiment",
+            ));
+        }
+        if !request.columns.is_empty() {
+            return Err(ServiceError::invalid("columns", "only with paired=true"));
+        }
         let runs: Vec<RunRecord> = match (experiment_id, request.run_ids.is_empty()) {
             (Some(_), false) => {
                 return Err(ServiceError::invalid(
@@ -286,6 +308,7 @@ impl Service {
             unfinished_run_ids,
             units,
             table,
+            samples_per_column: None,
         })
     }
 }

@@ -1,6 +1,6 @@
 //! The operations both APIs call, by noun: [`runs`] (submit, read, list, cancel, watch, metrics),
 //! [`traces`] (stored traces and controller series), [`experiments`] (batches and comparison
-//! tables), with the response structs in [`views`]. Requests become validated core types in
+//! tables; [`monte_carlo`] their statistics), with the response structs in [`views`]. Requests become validated core types in
 //! [`request`], once. The service knows the workers only through the [`Registry`] of runs they
 //! are simulating and the [`Telemetry`] they record into.
 
@@ -10,6 +10,7 @@ mod error;
 pub mod events;
 mod experiments;
 mod limits;
+mod monte_carlo;
 pub mod request;
 mod runs;
 mod trace_reader;
@@ -25,6 +26,7 @@ pub use edits::{Deleted, EditRequest};
 pub use error::ServiceError;
 pub use events::{EventBus, RunEvent};
 pub use experiments::ComparisonRequest;
+pub use monte_carlo::SampleColumns;
 pub use request::{ExperimentRequest, RunOverride, RunRequest, Sweep, SweepParameter};
 pub use runs::ListRuns;
 pub use trace_reader::{TraceBlocks, TracePlan};

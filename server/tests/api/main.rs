@@ -11,6 +11,7 @@ mod grpc;
 mod health;
 mod helpers;
 mod hostile;
+mod monte_carlo;
 mod reads;
 mod runs;
 mod series;

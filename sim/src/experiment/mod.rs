@@ -4,8 +4,11 @@
 pub mod channels;
 pub mod initial_state;
 pub mod metrics;
+pub mod monte_carlo;
 pub mod presets;
+pub mod sample_table;
 pub mod scenario;
 pub mod simulation;
+pub mod statistics;
 pub mod table;
 pub mod trace;
