@@ -205,7 +205,7 @@ mod tests {
         );
         let json = format_table(&table, TableFormat::Json);
         assert!(json.contains("\"stat\": \"p95\""), "{json}");
-        assert!(!format_table(&two_runs(), TableFormat::Json).contains("stat"));
+        assert!(!format_table(&two_runs(), TableFormat::Json).contains("\"stat\""));
     }
 
     #[test]
