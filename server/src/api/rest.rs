@@ -791,7 +791,7 @@ async fn experiment_table(
 /// Table 1 for any runs.
 #[utoipa::path(
     get, path = "/v1/compare", params(CompareQuery),
-    responses((status = 200, description = "The table (format=json), or CSV or Markdown", content((TableJson = "application/json"), (String = "text/csv"), (String = "text/markdown"))), (status = 422, body = Problem, content_type = "application/problem+json"))
+    responses((status = 200, description = "The table (format=json), or CSV or Markdown", content((TableJson = "application/json"), (String = "text/csv"), (String = "text/markdown"))), (status = 404, description = "No experiment has that id (with experiment=)", body = Problem, content_type = "application/problem+json"), (status = 422, body = Problem, content_type = "application/problem+json"))
 )]
 async fn compare(
     State(service): State<Service>,
