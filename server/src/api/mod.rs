@@ -3,8 +3,10 @@
 pub mod auth;
 pub mod dashboard;
 pub mod error;
+pub mod export;
 pub mod figures;
 pub mod grpc;
+mod grpc_export;
 pub mod rate_limit;
 pub mod rest;
 pub mod serve;

@@ -7,6 +7,8 @@
 mod error;
 pub mod events;
 mod experiments;
+pub mod export;
+pub mod metric_columns;
 pub mod request;
 mod runs;
 mod traces;
@@ -20,6 +22,8 @@ use tokio::sync::{Notify, watch};
 pub use error::ServiceError;
 pub use events::{EventBus, RunEvent};
 pub use experiments::ComparisonRequest;
+pub use export::ExportFormat;
+pub use metric_columns::{MetricColumns, MetricColumnsRequest, MetricRunRow};
 pub use request::{ExperimentRequest, RunOverride, RunRequest, Sweep, SweepParameter};
 pub use runs::ListRuns;
 pub use traces::{DecodedSeries, TraceRequest, TraceShape};
