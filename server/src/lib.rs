@@ -13,6 +13,7 @@ pub mod domain;
 pub mod fixtures;
 pub mod queue;
 pub mod run_control;
+pub mod scenario_patch;
 pub mod service;
 pub mod store;
 pub mod telemetry;

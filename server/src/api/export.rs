@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::{HeaderValue, header};
 use axum::response::{IntoResponse, Response};
 use axum::{Json, Router, routing::get};
@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use rovlab_sim::experiment::table::Units;
 
 use super::error::{ApiError, Problem};
+use super::extract::ApiPath;
 use super::rest::Params;
 use crate::domain::RunStatus;
 use crate::service::export::{self, ExportFormat};
@@ -190,7 +191,7 @@ pub fn metrics_csv(columns: &MetricColumns) -> String {
 )]
 pub async fn experiment_metrics(
     State(service): State<Service>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
     Params(query): Params<MetricsQuery>,
 ) -> Result<Response, ApiError> {
     let format = query.format.as_deref().unwrap_or_default();

@@ -12,7 +12,8 @@ use crate::domain::{RunOutcome, RunStatus};
 use crate::pb;
 use crate::service::{
     Comparison, ComparisonRequest, ExperimentRequest, ExperimentView, ListRuns, RunEvent,
-    RunOverride, RunRequest, RunView, Service, ServiceError, Sweep, TraceRequest,
+    RunOverride, RunRequest, RunSummary, RunView, Service, ServiceError, Sweep, TraceBlocks,
+    TraceRequest,
 };
 
 /// Trace chunks stay under 1 MB: samples per chunk across its channels (9 bytes each on the wire).
@@ -37,6 +38,17 @@ impl GrpcApi {
             .max_encoding_message_size(limit)
     }
 
+    /// The submitting client, for the per-client quota (see `extract::client_identity`).
+    fn client<T>(&self, request: &Request<T>) -> String {
+        let peer = request
+            .extensions()
+            .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+            .map(|axum::extract::ConnectInfo(address)| *address)
+            .or_else(|| request.remote_addr());
+        let headers = request.metadata().clone().into_headers();
+        super::extract::client_identity(self.service.config(), &headers, peer)
+    }
+
     /// Parses an optional JSON text field, checking its size first.
     fn json_field(
         &self,
@@ -57,6 +69,11 @@ impl GrpcApi {
             .map(Some)
             .map_err(|error| ServiceError::malformed(field, format!("must be valid JSON: {error}")))
     }
+}
+
+/// proto3 cannot tell an unset `page_size` from 0: 0 asks for the default page.
+fn default_page_size(size: u32) -> Option<u32> {
+    (size != 0).then_some(size)
 }
 
 fn optional(text: String) -> Option<String> {
@@ -84,6 +101,32 @@ fn outcome_pb(outcome: Option<RunOutcome>) -> i32 {
 fn run_pb(run: RunView) -> pb::Run {
     pb::Run {
         scenario_json: serde_json::to_string(&run.scenario).unwrap_or_default(),
+        status: status_pb(run.status),
+        outcome: outcome_pb(run.outcome),
+        name: run.name,
+        tags: run.tags,
+        controller: run.controller,
+        experiment_id: run.experiment_id.unwrap_or_default(),
+        scenario_hash: run.scenario_hash,
+        code_version: run.code_version,
+        attempts: run.attempts.max(0) as u32,
+        created_at: run.created_at,
+        started_at: run.started_at.unwrap_or_default(),
+        finished_at: run.finished_at.unwrap_or_default(),
+        progress: run.progress,
+        error: run.error.unwrap_or_default(),
+        label: run.label,
+        duration_s: run.duration_s,
+        outcome_time_s: run.outcome_time_s,
+        wall_time_s: run.wall_time_s,
+        id: run.id,
+    }
+}
+
+/// A listed run: a `Run` without its scenario (`scenario_json` empty; GetRun has it).
+fn summary_pb(run: RunSummary) -> pb::Run {
+    pb::Run {
+        scenario_json: String::new(),
         status: status_pb(run.status),
         outcome: outcome_pb(run.outcome),
         name: run.name,
@@ -211,6 +254,7 @@ impl pb::experiments_server::Experiments for GrpcApi {
         &self,
         request: Request<pb::SubmitRunRequest>,
     ) -> Result<Response<pb::SubmitRunResponse>, Status> {
+        let client = self.client(&request);
         let message = request.into_inner();
         let run_request = (|| {
             Ok::<_, ServiceError>(RunRequest {
@@ -222,6 +266,7 @@ impl pb::experiments_server::Experiments for GrpcApi {
                 name: optional(message.name),
                 tags: message.tags,
                 idempotency_key: optional(message.idempotency_key),
+                client: Some(client),
             })
         })()
         .map_err(to_status)?;
@@ -260,13 +305,13 @@ impl pb::experiments_server::Experiments for GrpcApi {
                 controller: optional(message.controller),
                 tag: optional(message.tag),
                 experiment_id: optional(message.experiment_id),
-                page_size: Some(message.page_size),
+                page_size: default_page_size(message.page_size),
                 page_token: optional(message.page_token),
             })
             .await
             .map_err(to_status)?;
         Ok(Response::new(pb::ListRunsResponse {
-            runs: page.items.into_iter().map(run_pb).collect(),
+            runs: page.items.into_iter().map(summary_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),
         }))
     }
@@ -326,17 +371,23 @@ impl pb::experiments_server::Experiments for GrpcApi {
         request: Request<pb::GetTraceRequest>,
     ) -> Result<Response<Self::GetTraceStream>, Status> {
         let message = request.into_inner();
+        let trace_request = TraceRequest {
+            channels: message.channels,
+            from_s: message.from_s,
+            to_s: message.to_s,
+            max_points: message.max_points,
+        };
+        if let Some(blocks) = self
+            .service
+            .trace_blocks(&message.id, &trace_request)
+            .await
+            .map_err(to_status)?
+        {
+            return Ok(Response::new(stream_trace(blocks)));
+        }
         let trace = self
             .service
-            .trace(
-                &message.id,
-                TraceRequest {
-                    channels: message.channels,
-                    from_s: message.from_s,
-                    to_s: message.to_s,
-                    max_points: message.max_points,
-                },
-            )
+            .trace(&message.id, trace_request)
             .await
             .map_err(to_status)?;
         let rows = trace.channels.first().map_or(0, |(_, v)| v.len());
@@ -368,6 +419,7 @@ impl pb::experiments_server::Experiments for GrpcApi {
         &self,
         request: Request<pb::SubmitExperimentRequest>,
     ) -> Result<Response<pb::SubmitExperimentResponse>, Status> {
+        let client = self.client(&request);
         let message = request.into_inner();
         let experiment = (|| {
             let runs = match self.json_field("runs_json", &message.runs_json)? {
@@ -403,6 +455,8 @@ impl pb::experiments_server::Experiments for GrpcApi {
                 sweep,
                 name: optional(message.name),
                 tags: message.tags,
+                idempotency_key: optional(message.idempotency_key),
+                client: Some(client),
             })
         })()
         .map_err(to_status)?;
@@ -486,7 +540,10 @@ impl pb::experiments_server::Experiments for GrpcApi {
         let message = request.into_inner();
         let page = self
             .service
-            .list_experiments(Some(message.page_size), optional(message.page_token))
+            .list_experiments(
+                default_page_size(message.page_size),
+                optional(message.page_token),
+            )
             .await
             .map_err(to_status)?;
         Ok(Response::new(pb::ListExperimentsResponse {
@@ -494,6 +551,45 @@ impl pb::experiments_server::Experiments for GrpcApi {
             next_page_token: page.next_page_token.unwrap_or_default(),
         }))
     }
+}
+
+/// A full-resolution trace as chunks of under 1 MB, each read and decoded when the one before
+/// has been taken by the client (a channel of one chunk), so memory stays bounded.
+fn stream_trace(blocks: TraceBlocks) -> GrpcStream<pb::TraceChunk> {
+    let (sender, receiver) = tokio::sync::mpsc::channel(1);
+    tokio::spawn(async move {
+        let plan = &blocks.plan;
+        let names = plan.names();
+        let all: Vec<usize> = (0..names.len()).collect();
+        let rows_per_chunk = (TRACE_CHUNK_SAMPLES / names.len().max(1)).max(1);
+        let mut offset = plan.start;
+        loop {
+            let end = (offset + rows_per_chunk).min(plan.end);
+            let chunk = blocks
+                .rows(&all, offset, end)
+                .await
+                .map(|channels| pb::TraceChunk {
+                    offset: (offset - plan.start) as u64,
+                    channels: names
+                        .iter()
+                        .zip(channels)
+                        .map(|(name, values)| pb::TraceChannel {
+                            name: name.clone(),
+                            values,
+                        })
+                        .collect(),
+                });
+            let failed = chunk.is_err();
+            if sender.send(chunk.map_err(to_status)).await.is_err() || failed {
+                return;
+            }
+            offset = end;
+            if offset >= plan.end {
+                return;
+            }
+        }
+    });
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(receiver))
 }
 
 fn path_suffix<E>(error: &serde_path_to_error::Error<E>) -> String {

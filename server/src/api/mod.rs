@@ -4,12 +4,14 @@ pub mod auth;
 pub mod dashboard;
 pub mod error;
 pub mod export;
+pub mod extract;
 pub mod figures;
 pub mod grpc;
 mod grpc_export;
 pub mod rate_limit;
 pub mod rest;
 pub mod serve;
+pub mod trace_body;
 
 use std::convert::Infallible;
 

@@ -150,8 +150,20 @@ impl Service {
         };
         let names = validate_names(&request.names)?;
         self.experiment_record(&request.experiment_id).await?;
+        // A run of a batch is stored as replacements of the batch's base scenario: its seed is
+        // its own replacement of `/seed`, or the base's seed (read once, not once per run).
+        let base_seed: Option<i64> = sqlx::query_scalar(
+            "SELECT json_extract(base_scenario_json, '$.seed') FROM experiments WHERE id = ?",
+        )
+        .bind(&request.experiment_id)
+        .fetch_optional(self.inner.store.reader())
+        .await?
+        .flatten();
         let runs = sqlx::query(
-            "SELECT id, label, controller, status, tags_json, json_extract(scenario_json, '$.seed') AS seed \
+            "SELECT id, label, controller, status, tags_json, COALESCE(\
+               (SELECT json_extract(p.value, '$[1]') FROM json_each(scenario_patch_json) p \
+                WHERE json_extract(p.value, '$[0]') = '/seed'), \
+               CASE WHEN scenario_json <> '' THEN json_extract(scenario_json, '$.seed') END) AS seed \
              FROM runs WHERE experiment_id = ? ORDER BY position, seq",
         )
         .bind(&request.experiment_id)
@@ -169,7 +181,10 @@ impl Service {
                     ServiceError::Internal(format!("a run has the status {status:?}"))
                 })?,
                 tags: serde_json::from_str(&tags).unwrap_or_default(),
-                seed: run.try_get::<Option<i64>, _>("seed").unwrap_or(None),
+                seed: run
+                    .try_get::<Option<i64>, _>("seed")
+                    .unwrap_or(None)
+                    .or(base_seed),
                 values: vec![None; names.len()],
             });
         }

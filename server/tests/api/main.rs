@@ -11,6 +11,7 @@ mod health;
 mod helpers;
 mod hostile;
 mod queries;
+mod reads;
 mod runs;
 mod series;
 mod validation;
