@@ -95,7 +95,7 @@ fn voltage_step(tau: f64) -> Scenario {
         time_constant_s: tau,
     };
     if let ControllerSpec::OpenLoop(o) = &mut s.controller {
-        o.voltages = [4.0, 0.0, 0.0, 0.0];
+        o.voltages = vec![4.0, 0.0, 0.0, 0.0];
     }
     s
 }

@@ -9,6 +9,7 @@
 //! their derivative. Discrete states (a per-call accumulator, an MPC plan) live in the controller.
 
 pub mod adaptive_mpc;
+pub mod allocation;
 pub mod linear_model;
 pub mod mpc;
 pub mod open_loop;
@@ -21,6 +22,7 @@ pub mod system_id;
 use nalgebra::{Vector3, Vector4, Vector6};
 use serde::{Deserialize, Serialize};
 
+use crate::error::{SpecError, check};
 use crate::math::wrap_angle;
 use crate::plant::body::RigidBody;
 use crate::plant::dynamics::Attitude;
@@ -187,6 +189,52 @@ pub fn inertial_force(
     };
     let yaw = yaw_row.dot(&Vector3::new(body_force[3], body_force[4], body_force[5]));
     Vector4::new(linear[0], linear[1], linear[2], yaw)
+}
+
+/// Roll and pitch held at zero when all six DOFs are controlled (`control.roll_pitch_hold`):
+/// K_η = k_p,φ·(0 − φ) − k_d,φ·φ̇ and M_η likewise in θ, generalised forces on the Euler angles
+/// that eq. (21) maps to the body like the other four.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RollPitchHold {
+    /// [k_p,φ, k_p,θ] (N·m/rad).
+    pub kp: [f64; 2],
+    /// [k_d,φ, k_d,θ] (N·m·s/rad).
+    pub kd: [f64; 2],
+}
+
+impl RollPitchHold {
+    pub fn validate(&self) -> Result<(), SpecError> {
+        for (name, gains) in [("kp", &self.kp), ("kd", &self.kd)] {
+            for (i, g) in gains.iter().enumerate() {
+                check::in_range(&format!("{name}[{i}]"), *g, 0.0, 1e9)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// [K_η, M_η] at pose η with rate η̇.
+    pub fn force(&self, pose: &Vector6<f64>, pose_rate: &Vector6<f64>) -> [f64; 2] {
+        [
+            -self.kp[0] * pose[3] - self.kd[0] * pose_rate[3],
+            -self.kp[1] * pose[4] - self.kd[1] * pose_rate[4],
+        ]
+    }
+}
+
+/// τ_d over all six DOFs from τ_η,d = [X Y Z K M N], eq. (21): Jᵀ (default) or J⁻¹.
+pub fn body_force_6dof(
+    transform: ForceTransform,
+    attitude: &Attitude,
+    force_inertial: &Vector6<f64>,
+) -> Vector6<f64> {
+    let j = attitude.jacobian();
+    match transform {
+        ForceTransform::Transpose => j.transpose() * force_inertial,
+        ForceTransform::Inverse => j
+            .try_inverse()
+            .map_or_else(Vector6::zeros, |inverse| inverse * force_inertial),
+    }
 }
 
 #[cfg(test)]

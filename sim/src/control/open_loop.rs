@@ -9,14 +9,15 @@ use serde::{Deserialize, Serialize};
 
 use crate::control::schedule::{Schedule, ScheduledSignal};
 use crate::error::{SpecError, check};
-use crate::plant::thrusters::{ThrustCommand, Thrusters};
+use crate::plant::thrusters::{MAX_THRUSTERS, ThrustCommand, ThrustVector, Thrusters};
 
 /// Constant voltages, the scenario's `{"type": "open_loop", "voltages": [...]}`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OpenLoopSettings {
-    /// Voltage of each thruster (V), before saturation and dead-band.
-    pub voltages: [f64; 4],
+    /// Input of each thruster (V, or a force curve's normalised input), before saturation and
+    /// dead-band; one per thruster.
+    pub voltages: Vec<f64>,
     /// A time profile replacing the constant voltages; `null`: the constant `voltages`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub schedule: Option<Schedule>,
@@ -35,14 +36,16 @@ impl OpenLoopSettings {
 /// The open-loop actuation of a run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OpenLoop {
-    voltages: Vector4<f64>,
+    voltages: ThrustVector,
     schedule: Option<Schedule>,
 }
 
 impl OpenLoop {
     pub fn new(settings: &OpenLoopSettings) -> Self {
         Self {
-            voltages: Vector4::from(settings.voltages),
+            voltages: ThrustVector::from_fn(|i, _| {
+                settings.voltages.get(i).copied().unwrap_or(0.0)
+            }),
             schedule: settings.schedule.clone(),
         }
     }
@@ -53,8 +56,8 @@ impl OpenLoop {
         match &self.schedule {
             None => self.command(thrusters),
             Some(s) => match s.signal {
-                ScheduledSignal::Voltage => voltage_command(thrusters, &s.at(time)),
-                ScheduledSignal::Thrust => thrust_command(thrusters, &s.at(time)),
+                ScheduledSignal::Voltage => voltage_command(thrusters, &pad(&s.at(time))),
+                ScheduledSignal::Thrust => thrust_command(thrusters, &pad(&s.at(time))),
             },
         }
     }
@@ -66,24 +69,45 @@ impl OpenLoop {
     }
 }
 
-fn voltage_command(thrusters: &Thrusters, voltages: &Vector4<f64>) -> ThrustCommand {
-    {
-        let limit = thrusters.params.voltage_limit_v;
-        let voltage = voltages.map(|v| v.clamp(-limit, limit));
-        let thrust = Vector4::from_fn(|i, _| thrusters.thrust_at(i, voltage[i]));
-        ThrustCommand {
-            desired_thrust: thrust,
-            voltage,
-            thrust,
-            saturated: std::array::from_fn(|i| voltage[i].abs() >= limit),
+/// A schedule's four values (the Kaxan's thrusters), the others 0.
+fn pad(values: &Vector4<f64>) -> ThrustVector {
+    ThrustVector::from_fn(|i, _| if i < 4 { values[i] } else { 0.0 })
+}
+
+fn voltage_command(thrusters: &Thrusters, voltages: &ThrustVector) -> ThrustCommand {
+    let n = thrusters.count();
+    let limit = thrusters.params.voltage_limit_v;
+    let voltage = ThrustVector::from_fn(|i, _| {
+        if i < n {
+            voltages[i].clamp(-limit, limit)
+        } else {
+            0.0
         }
+    });
+    let thrust = ThrustVector::from_fn(|i, _| {
+        if i < n {
+            thrusters.thrust_at(i, voltage[i])
+        } else {
+            0.0
+        }
+    });
+    let saturated: [bool; MAX_THRUSTERS] = std::array::from_fn(|i| voltage[i].abs() >= limit);
+    ThrustCommand {
+        desired_thrust: thrust,
+        voltage,
+        thrust,
+        saturated,
     }
 }
 
 /// Scheduled thrusts clipped to what ±voltage_limit_v gives; the voltage logged is the inverse fit's.
-fn thrust_command(thrusters: &Thrusters, values: &Vector4<f64>) -> ThrustCommand {
+fn thrust_command(thrusters: &Thrusters, values: &ThrustVector) -> ThrustCommand {
+    let n = thrusters.count();
     let limit = thrusters.params.voltage_limit_v;
-    let thrust = Vector4::from_fn(|i, _| {
+    let thrust = ThrustVector::from_fn(|i, _| {
+        if i >= n {
+            return 0.0;
+        }
         let (lo, hi) = (
             thrusters.thrust_at(i, -limit),
             thrusters.thrust_at(i, limit),
@@ -92,7 +116,13 @@ fn thrust_command(thrusters: &Thrusters, values: &Vector4<f64>) -> ThrustCommand
     });
     ThrustCommand {
         desired_thrust: *values,
-        voltage: Vector4::from_fn(|i, _| thrusters.voltage_for(i, thrust[i]).clamp(-limit, limit)),
+        voltage: ThrustVector::from_fn(|i, _| {
+            if i < n {
+                thrusters.voltage_for(i, thrust[i]).clamp(-limit, limit)
+            } else {
+                0.0
+            }
+        }),
         thrust,
         saturated: std::array::from_fn(|i| thrust[i] != values[i]),
     }
@@ -108,14 +138,14 @@ mod tests {
         let thrusters = Thrusters::new(&ThrusterParams::kaxan());
         let limit = thrusters.params.voltage_limit_v;
         let open_loop = OpenLoop::new(&OpenLoopSettings {
-            voltages: [2.0 * limit, -2.0 * limit, 0.5 * limit, 0.0],
+            voltages: vec![2.0 * limit, -2.0 * limit, 0.5 * limit, 0.0],
             schedule: None,
         });
         let command = open_loop.command(&thrusters);
         assert_eq!(command.voltage[0], limit);
         assert_eq!(command.voltage[1], -limit);
         assert_eq!(command.voltage[2], 0.5 * limit);
-        assert_eq!(command.saturated, [true, true, false, false]);
+        assert_eq!(command.saturated[..4], [true, true, false, false]);
         for i in 0..4 {
             assert_eq!(
                 command.thrust[i],
@@ -128,7 +158,7 @@ mod tests {
     #[test]
     fn a_non_finite_voltage_is_rejected_by_name() {
         let settings = OpenLoopSettings {
-            voltages: [0.0, f64::NAN, 0.0, 0.0],
+            voltages: vec![0.0, f64::NAN, 0.0, 0.0],
             schedule: None,
         };
         assert!(

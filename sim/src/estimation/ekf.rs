@@ -10,7 +10,7 @@
 
 use std::collections::VecDeque;
 
-use nalgebra::{SMatrix, SVector, Vector3, Vector4, Vector6};
+use nalgebra::{SMatrix, SVector, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{SpecError, check};
@@ -18,7 +18,7 @@ use crate::estimation::sensors::Measurement;
 use crate::math::wrap_angle;
 use crate::plant::body::RigidBody;
 use crate::plant::dynamics::{self, Attitude, State};
-use crate::plant::thrusters::Thrusters;
+use crate::plant::thrusters::{ThrustVector, Thrusters};
 use crate::plant::vehicle::VehicleParams;
 
 pub type Covariance = SMatrix<f64, 12, 12>;
@@ -143,7 +143,7 @@ pub struct Ekf {
     current: Vector3<f64>,
     thruster_tau: Option<f64>,
     /// The filter's lagged thrust (when it models a lag).
-    lagged_thrust: Vector4<f64>,
+    lagged_thrust: ThrustVector,
     process: SVector<f64, 12>,
     step_s: f64,
     x: State,
@@ -176,7 +176,7 @@ impl Ekf {
             thrusters: model.thrusters,
             current: model.current,
             thruster_tau: settings.thruster_time_constant_s,
-            lagged_thrust: Vector4::zeros(),
+            lagged_thrust: ThrustVector::zeros(),
             process: SVector::from(settings.process_noise),
             step_s,
             x: initial,
@@ -282,7 +282,9 @@ impl Ekf {
     }
 
     /// Predict to the next step under the commanded thrust held over the step.
-    pub fn predict(&mut self, commanded_thrust: &Vector4<f64>) {
+    pub fn predict<const L: usize>(&mut self, commanded: &SVector<f64, L>) {
+        let commanded_thrust =
+            &ThrustVector::from_fn(|i, _| if i < L { commanded[i] } else { 0.0 });
         let thrust = match self.thruster_tau {
             None => *commanded_thrust,
             Some(tau) => {
@@ -427,6 +429,7 @@ mod tests {
     use crate::estimation::sensors::{Sensor, SensorKind, SensorSpec};
     use crate::plant::vehicle::Environment;
     use crate::random::RandomStream;
+    use nalgebra::Vector4;
 
     fn model() -> EkfModel {
         let env = Environment::default();

@@ -10,7 +10,7 @@ use nalgebra::Vector4;
 
 use crate::control::schedule::ScheduledSignal;
 use crate::control::{ForceTransform, body_force_4dof};
-use crate::experiment::scenario::{ControllerSpec, Scenario};
+use crate::experiment::scenario::{AllocationSpec, ControllerSpec, Scenario};
 use crate::math::wrap_angle;
 use crate::plant::dynamics::Attitude;
 use crate::plant::thrusters::{THRUSTERS, ThrustCommand, Thrusters};
@@ -41,6 +41,10 @@ pub enum Signal {
     PayloadsHeld,
     /// The estimator's state estimate x̂ = [η̂ ν̂].
     Estimate,
+    /// Roll and pitch errors 0 − φ, 0 − θ when all six DOFs are controlled.
+    RollPitchError,
+    /// The roll/pitch hold's [K_η, M_η].
+    RollPitchForce,
 }
 
 /// How a channel is rebuilt from the other channels of its row (and the scenario), bit for bit.
@@ -85,6 +89,16 @@ pub enum Presence {
     ThrustFromVoltage,
     /// Otherwise: the applied thrust is a plant state or a schedule, recorded as is.
     ThrustRecorded,
+    /// Desired thrust is T₄⁻¹·τ_d of the logged τ (the paper's direct allocation, instant thrusters).
+    DesiredFromForce,
+    /// Otherwise (a pseudo-inverse or QP allocation, thruster dynamics): recorded as is.
+    DesiredRecorded,
+    /// The thrusters take a voltage (the Kaxan's fits): `voltage_k`.
+    VoltageInput,
+    /// The thrusters take a normalised input (a force curve): `input_k`.
+    NormalisedInput,
+    /// All six DOFs are controlled: roll and pitch errors and forces.
+    AllDofs,
 }
 
 /// What a run's trace holds besides the fixed channels: the size of its channel groups.
@@ -95,6 +109,12 @@ pub struct RunShape {
     pub estimator: bool,
     /// `thrust_*` and `desired_thrust_*` are functions of the voltages (derivable).
     pub thrust_from_voltage: bool,
+    /// The allocation is the paper's T₄⁻¹ (so `desired_thrust_*` derives from `tau_*`).
+    pub direct_allocation: bool,
+    /// The thrusters' input is a normalised command (`input_k`), not a voltage.
+    pub normalised_input: bool,
+    /// Roll and pitch are controlled: `error_phi`, `error_theta`, `tau_k`, `tau_m`.
+    pub all_dofs: bool,
 }
 
 impl Default for RunShape {
@@ -104,6 +124,9 @@ impl Default for RunShape {
             thrusters: THRUSTERS,
             estimator: false,
             thrust_from_voltage: true,
+            direct_allocation: true,
+            normalised_input: false,
+            all_dofs: false,
         }
     }
 }
@@ -112,10 +135,20 @@ impl RunShape {
     pub fn of(scenario: &Scenario) -> Self {
         let thrust_schedule = matches!(&scenario.controller, ControllerSpec::OpenLoop(s)
             if s.schedule.as_ref().is_some_and(|s| s.signal == ScheduledSignal::Thrust));
+        let thrusters = &scenario.vehicle.thrusters;
+        let control = &scenario.control;
+        let square = thrusters.count() == THRUSTERS && control.dofs.is_paper();
         Self {
+            thrusters: thrusters.count(),
             estimator: !scenario.estimator.is_none(),
-            thrust_from_voltage: scenario.vehicle.thrusters.dynamics.is_none() && !thrust_schedule,
-            ..Self::default()
+            thrust_from_voltage: thrusters.dynamics.is_none() && !thrust_schedule,
+            direct_allocation: square
+                && matches!(
+                    control.allocation,
+                    AllocationSpec::Auto | AllocationSpec::Direct
+                ),
+            normalised_input: thrusters.normalised_input(),
+            all_dofs: !control.dofs.is_paper(),
         }
     }
 }
@@ -127,6 +160,11 @@ impl Presence {
             Presence::WithEstimator => shape.estimator,
             Presence::ThrustFromVoltage => shape.thrust_from_voltage,
             Presence::ThrustRecorded => !shape.thrust_from_voltage,
+            Presence::DesiredFromForce => shape.thrust_from_voltage && shape.direct_allocation,
+            Presence::DesiredRecorded => !(shape.thrust_from_voltage && shape.direct_allocation),
+            Presence::VoltageInput => !shape.normalised_input,
+            Presence::NormalisedInput => shape.normalised_input,
+            Presence::AllDofs => shape.all_dofs,
         }
     }
 }
@@ -238,7 +276,7 @@ pub const CHANNEL_TABLE: &[ChannelGroup] = &[
             0,
             Derived(Derivation::DesiredThrust),
         ),
-        Presence::ThrustFromVoltage,
+        Presence::DesiredFromForce,
     ),
     present(
         group(
@@ -248,7 +286,7 @@ pub const CHANNEL_TABLE: &[ChannelGroup] = &[
             0,
             Recorded,
         ),
-        Presence::ThrustRecorded,
+        Presence::DesiredRecorded,
     ),
     present(
         group(
@@ -264,7 +302,14 @@ pub const CHANNEL_TABLE: &[ChannelGroup] = &[
         group(PerThruster("thrust"), "N", Signal::Thrust, 0, Recorded),
         Presence::ThrustRecorded,
     ),
-    group(PerThruster("voltage"), "V", Signal::Voltage, 0, Recorded),
+    present(
+        group(PerThruster("voltage"), "V", Signal::Voltage, 0, Recorded),
+        Presence::VoltageInput,
+    ),
+    present(
+        group(PerThruster("input"), "1", Signal::Voltage, 0, Recorded),
+        Presence::NormalisedInput,
+    ),
     group(
         Named(&["payload_attached"]),
         "count",
@@ -312,6 +357,26 @@ pub const CHANNEL_TABLE: &[ChannelGroup] = &[
         ),
         Presence::WithEstimator,
     ),
+    present(
+        group(
+            Named(&["error_phi", "error_theta"]),
+            "rad",
+            Signal::RollPitchError,
+            0,
+            Recorded,
+        ),
+        Presence::AllDofs,
+    ),
+    present(
+        group(
+            Named(&["tau_k", "tau_m"]),
+            "N·m",
+            Signal::RollPitchForce,
+            0,
+            Recorded,
+        ),
+        Presence::AllDofs,
+    ),
 ];
 
 /// One column of a run's trace.
@@ -345,6 +410,8 @@ pub struct Sample<'a> {
     pub reference: &'a ReferenceSample,
     pub error: &'a Vector4<f64>,
     pub force_inertial: &'a Vector4<f64>,
+    /// The roll/pitch hold's [K_η, M_η].
+    pub roll_pitch_force: &'a [f64; 2],
     pub command: &'a ThrustCommand,
     pub payloads_held: usize,
     /// The estimator's x̂, when one runs.
@@ -365,6 +432,8 @@ impl Sample<'_> {
             Signal::Voltage => self.command.voltage[component],
             Signal::PayloadsHeld => self.payloads_held as f64,
             Signal::Estimate => self.estimate.map_or(f64::NAN, |e| e[component]),
+            Signal::RollPitchError => -self.state[3 + component],
+            Signal::RollPitchForce => self.roll_pitch_force[component],
         }
     }
 }

@@ -8,6 +8,8 @@
 use std::collections::BTreeMap;
 
 use nalgebra::Vector4;
+
+use crate::plant::thrusters::{MAX_THRUSTERS, THRUSTERS, ThrustVector};
 use serde_json::{Map, Value, json};
 
 const DOF: [&str; 4] = ["x", "y", "z", "psi"];
@@ -61,10 +63,15 @@ pub struct MetricsAccumulator {
     step_s: f64,
     error_squares: Vector4<f64>,
     max_abs_error: Vector4<f64>,
-    thrust_squares: Vector4<f64>,
-    thrust_change_squares: Vector4<f64>,
-    last_thrust: Option<Vector4<f64>>,
-    saturated: [usize; 4],
+    thrust_squares: ThrustVector,
+    thrust_change_squares: ThrustVector,
+    last_thrust: Option<ThrustVector>,
+    saturated: [usize; MAX_THRUSTERS],
+    /// Thrusters of the vehicle: `rms_thrust_1` … `rms_thrust_N`.
+    thrusters: usize,
+    /// Roll and pitch are controlled (to zero): `rmse_phi`, `rmse_theta`.
+    roll_pitch_controlled: bool,
+    roll_pitch_squares: [f64; 2],
     max_abs_roll: f64,
     max_abs_pitch: f64,
     controller_calls: usize,
@@ -79,10 +86,13 @@ impl MetricsAccumulator {
             step_s,
             error_squares: Vector4::zeros(),
             max_abs_error: Vector4::zeros(),
-            thrust_squares: Vector4::zeros(),
-            thrust_change_squares: Vector4::zeros(),
+            thrust_squares: ThrustVector::zeros(),
+            thrust_change_squares: ThrustVector::zeros(),
             last_thrust: None,
-            saturated: [0; 4],
+            saturated: [0; MAX_THRUSTERS],
+            thrusters: THRUSTERS,
+            roll_pitch_controlled: false,
+            roll_pitch_squares: [0.0; 2],
             max_abs_roll: 0.0,
             max_abs_pitch: 0.0,
             controller_calls: 0,
@@ -91,12 +101,19 @@ impl MetricsAccumulator {
         }
     }
 
+    /// A vehicle with `thrusters` thrusters, roll and pitch controlled or not.
+    pub fn for_vehicle(mut self, thrusters: usize, roll_pitch_controlled: bool) -> Self {
+        self.thrusters = thrusters.min(MAX_THRUSTERS);
+        self.roll_pitch_controlled = roll_pitch_controlled;
+        self
+    }
+
     /// One sample: tracking error, thrust signal, saturation flags and attitude.
-    pub fn record(
+    pub fn record<const L: usize>(
         &mut self,
         error: &Vector4<f64>,
-        thrust: &Vector4<f64>,
-        saturated: &[bool; 4],
+        thrust: &nalgebra::SVector<f64, L>,
+        saturated: &[bool],
         roll: f64,
         pitch: f64,
     ) {
@@ -104,16 +121,21 @@ impl MetricsAccumulator {
         for i in 0..4 {
             self.error_squares[i] += error[i] * error[i];
             self.max_abs_error[i] = self.max_abs_error[i].max(error[i].abs());
+        }
+        let thrust = ThrustVector::from_fn(|i, _| if i < L { thrust[i] } else { 0.0 });
+        for i in 0..self.thrusters {
             self.thrust_squares[i] += thrust[i] * thrust[i];
-            if saturated[i] {
+            if saturated.get(i).copied().unwrap_or(false) {
                 self.saturated[i] += 1;
             }
         }
+        self.roll_pitch_squares[0] += roll * roll;
+        self.roll_pitch_squares[1] += pitch * pitch;
         if let Some(last) = self.last_thrust {
             let change = thrust - last;
             self.thrust_change_squares += change.component_mul(&change);
         }
-        self.last_thrust = Some(*thrust);
+        self.last_thrust = Some(thrust);
         self.max_abs_roll = self.max_abs_roll.max(roll.abs());
         self.max_abs_pitch = self.max_abs_pitch.max(pitch.abs());
     }
@@ -131,10 +153,19 @@ impl MetricsAccumulator {
         let mut m = Metrics::default();
         let (si, paper) = (&mut m.values, &mut m.paper_units);
         for i in 0..4 {
-            let (dof, k) = (DOF[i], i + 1);
+            let dof = DOF[i];
             si.insert(format!("rmse_{dof}"), (self.error_squares[i] / n).sqrt());
             paper.insert(format!("rmse_{dof}"), self.error_squares[i].sqrt());
             si.insert(format!("max_abs_error_{dof}"), self.max_abs_error[i]);
+        }
+        if self.roll_pitch_controlled {
+            for (dof, sq) in ["phi", "theta"].iter().zip(self.roll_pitch_squares) {
+                si.insert(format!("rmse_{dof}"), (sq / n).sqrt());
+                paper.insert(format!("rmse_{dof}"), sq.sqrt());
+            }
+        }
+        for i in 0..self.thrusters {
+            let k = i + 1;
             si.insert(
                 format!("rms_thrust_{k}"),
                 (self.thrust_squares[i] / n).sqrt(),

@@ -150,7 +150,7 @@ fn paper_controller(name: &str) -> Result<ControllerSpec, SpecError> {
         "mpc" => ControllerSpec::Mpc(MpcSettings::default()),
         "ampc" => ControllerSpec::Ampc(AdaptiveMpcSettings::default()),
         "open_loop" => ControllerSpec::OpenLoop(OpenLoopSettings {
-            voltages: [0.0; 4],
+            voltages: vec![0.0; 4],
             schedule: None,
         }),
         _ => {
@@ -202,14 +202,16 @@ fn apply_authors(s: &mut Scenario) {
     // upper limits are the forward cubics at +5 V with thrusters 3-4's evaluated with the constant
     // term of 1-2 (102.1185 N), its lower limits the cubics at −5 V (−101.758 N for 3-4).
     s.metrics.thrust_signal = ThrustSignal::Desired;
-    let fits = s.vehicle.thrusters.thrust_fit;
-    let mut upper_fits = fits;
+    let fits = s.vehicle.thrusters.thrust_fit.clone();
+    let mut upper_fits = fits.clone();
     upper_fits[2][3] = fits[0][3];
     upper_fits[3][3] = fits[0][3];
     let v = s.vehicle.thrusters.voltage_limit_v;
-    s.metrics.desired_thrust_limits_n = Some(std::array::from_fn(|i| {
-        [cubic(&fits[i], -v), cubic(&upper_fits[i], v)]
-    }));
+    s.metrics.desired_thrust_limits_n = Some(
+        (0..fits.len())
+            .map(|i| [cubic(&fits[i], -v), cubic(&upper_fits[i], v)])
+            .collect(),
+    );
 }
 
 #[cfg(test)]

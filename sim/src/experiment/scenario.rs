@@ -17,6 +17,8 @@ use crate::plant::vehicle::{Environment, VehicleParams};
 use crate::reference::TrajectorySpec;
 
 pub use crate::control::ForceTransform;
+pub use crate::control::RollPitchHold;
+pub use crate::control::allocation::{AllocationSpec, ControlledDofs};
 pub use crate::control::open_loop::OpenLoopSettings;
 
 /// Longest simulated duration accepted (s): an hour at 100 Hz is 360 000 steps.
@@ -108,6 +110,17 @@ pub struct ControlOptions {
     /// Reset the controller's internal states at every payload event (the authors' runs restarted
     /// their simulation at the pickup).
     pub reset_on_payload_event: bool,
+    /// Controlled DOFs: `xyz_yaw` (the paper; roll and pitch passive) or `all` (roll and pitch
+    /// held at zero by `roll_pitch_hold`, for a fully actuated vehicle).
+    #[serde(default, skip_serializing_if = "ControlledDofs::is_paper")]
+    pub dofs: ControlledDofs,
+    /// Gains holding roll and pitch at zero with `dofs: all`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub roll_pitch_hold: Option<RollPitchHold>,
+    /// Thrust allocation: `auto` (T₄⁻¹ when square, else the pseudo-inverse), `direct`,
+    /// `pseudo_inverse` or `qp`.
+    #[serde(default, skip_serializing_if = "AllocationSpec::is_auto")]
+    pub allocation: AllocationSpec,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -163,7 +176,7 @@ pub struct MetricsSettings {
     /// (f_t,d of eq. (22), clipped to `desired_thrust_limits_n`: what the authors logged).
     pub thrust_signal: ThrustSignal,
     /// [min, max] of the logged desired thrust per thruster (N); `null`: unclipped.
-    pub desired_thrust_limits_n: Option<[[f64; 2]; 4]>,
+    pub desired_thrust_limits_n: Option<Vec<[f64; 2]>>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -180,6 +193,9 @@ impl Default for ControlOptions {
             evaluation: Evaluation::ZeroOrderHold,
             period_s: None,
             reset_on_payload_event: false,
+            dofs: ControlledDofs::XyzYaw,
+            roll_pitch_hold: None,
+            allocation: AllocationSpec::Auto,
         }
     }
 }
@@ -278,6 +294,13 @@ impl Scenario {
         check::positive("stability.max_yaw_error_rad", s.max_yaw_error_rad)?;
         check::in_range("stability.max_tilt_rad", s.max_tilt_rad, 1e-3, 1.5)?;
         if let Some(limits) = &self.metrics.desired_thrust_limits_n {
+            let n = self.vehicle.thrusters.count();
+            if limits.len() != n {
+                return Err(SpecError::new(
+                    "metrics.desired_thrust_limits_n",
+                    format!("must have one [min, max] per thruster ({n})"),
+                ));
+            }
             for (i, [lo, hi]) in limits.iter().enumerate() {
                 let f = format!("metrics.desired_thrust_limits_n[{i}]");
                 check::all_finite(&f, &[*lo, *hi])?;
@@ -413,6 +436,7 @@ impl Scenario {
     }
 
     fn validate_control(&self) -> Result<(), SpecError> {
+        self.validate_actuation()?;
         if let Some(period) = self.control.period_s {
             check::positive("control.period_s", period)?;
             let ratio = period / self.simulation.step_s;
@@ -428,6 +452,61 @@ impl Scenario {
                     "must not exceed simulation.duration_s",
                 ));
             }
+        }
+        Ok(())
+    }
+}
+
+impl Scenario {
+    /// Controlled DOFs, allocation and thruster counts agree with the vehicle.
+    fn validate_actuation(&self) -> Result<(), SpecError> {
+        let thrusters = &self.vehicle.thrusters;
+        let n = thrusters.count();
+        let control = &self.control;
+        thrusters
+            .check_rank(control.dofs.rows())
+            .map_err(|e| e.within("vehicle.thrusters"))?;
+        control
+            .allocation
+            .validate(n)
+            .map_err(|e| e.within("control.allocation"))?;
+        if control.allocation == AllocationSpec::Direct && control.dofs.rows().len() != n {
+            return Err(SpecError::new(
+                "control.allocation",
+                format!("direct needs as many thrusters ({n}) as controlled DOFs"),
+            ));
+        }
+        match (&control.dofs, &control.roll_pitch_hold) {
+            (ControlledDofs::All, None) => {
+                return Err(SpecError::new(
+                    "control.roll_pitch_hold",
+                    "is required when control.dofs is all",
+                ));
+            }
+            (_, Some(hold)) => hold
+                .validate()
+                .map_err(|e| e.within("control.roll_pitch_hold"))?,
+            _ => {}
+        }
+        if let ControllerSpec::OpenLoop(open_loop) = &self.controller
+            && open_loop.voltages.len() != n
+        {
+            return Err(SpecError::new(
+                "controller.voltages",
+                format!("must have one entry per thruster ({n})"),
+            ));
+        }
+        let four_thrusters = n == crate::plant::thrusters::THRUSTERS && control.dofs.is_paper();
+        let constrained_mpc = match &self.controller {
+            ControllerSpec::Mpc(m) => m.constraints.thrust_limits,
+            ControllerSpec::Ampc(a) => a.mpc.constraints.thrust_limits,
+            _ => false,
+        };
+        if constrained_mpc && !four_thrusters {
+            return Err(SpecError::new(
+                "controller.constraints.thrust_limits",
+                "needs a four-thruster vehicle with the paper's DOFs (T₄⁻¹ maps the limits)",
+            ));
         }
         Ok(())
     }

@@ -4,13 +4,14 @@
 use nalgebra::{SVector, Vector3, Vector4, Vector6};
 
 use crate::control::adaptive_mpc::AdaptiveMpcController;
+use crate::control::allocation::{Allocator, ControlledDofs};
 use crate::control::mpc::MpcController;
 use crate::control::open_loop::OpenLoop;
 use crate::control::pid::Pid;
 use crate::control::sliding_mode::SlidingMode;
 use crate::control::{
-    ControlInput, Controller, ControllerContext, PayloadChange, body_force_4dof, inertial_force,
-    tracking_error,
+    ControlInput, Controller, ControllerContext, PayloadChange, body_force_4dof, body_force_6dof,
+    inertial_force, tracking_error,
 };
 use crate::error::SpecError;
 use crate::estimation::ekf::{
@@ -27,7 +28,7 @@ use crate::plant::body::RigidBody;
 use crate::plant::current::CurrentProcess;
 use crate::plant::dynamics::{self, Attitude, State};
 use crate::plant::thruster_dynamics::ThrusterDynamics;
-use crate::plant::thrusters::{ThrustCommand, Thrusters};
+use crate::plant::thrusters::{MAX_THRUSTERS, ThrustCommand, ThrustVector, Thrusters};
 use crate::reference::{Reference, ReferenceSample};
 use crate::stopwatch::Stopwatch;
 
@@ -35,8 +36,9 @@ use crate::stopwatch::Stopwatch;
 pub const MAX_CONTROLLER_STATES: usize = 8;
 /// Index of the first applied-thrust state (thruster dynamics) in the augmented state.
 const THRUST_STATE: usize = 12 + MAX_CONTROLLER_STATES;
-/// Plant state, controller states and the four applied thrusts, integrated together.
-type Augmented = SVector<f64, { 12 + MAX_CONTROLLER_STATES + 4 }>;
+/// Plant state, controller states and the applied thrusts (up to [`MAX_THRUSTERS`]), integrated
+/// together.
+type Augmented = SVector<f64, { 12 + MAX_CONTROLLER_STATES + MAX_THRUSTERS }>;
 /// Beyond this tilt T(η) of (3c) is numerically singular: the run cannot go on.
 const HARD_TILT_LIMIT_RAD: f64 = 1.55;
 /// One controller call in this many is timed for `controller_seconds_*`: reading the clock around
@@ -139,6 +141,8 @@ struct LoopOutput {
     control_error: Vector4<f64>,
     control_error_rate: Vector4<f64>,
     force_inertial: Vector4<f64>,
+    /// [K_η, M_η] of the roll/pitch hold (zero unless all six DOFs are controlled).
+    roll_pitch_force: [f64; 2],
     command: ThrustCommand,
     body_force: Vector6<f64>,
 }
@@ -150,6 +154,8 @@ struct Simulation<'a> {
     body: RigidBody,
     held: Vec<String>,
     thrusters: Thrusters,
+    /// Body force → thrusters over the controlled DOFs (the paper's T₄⁻¹, or N > DOF).
+    allocator: Allocator,
     reference: Box<dyn Reference>,
     actuation: Actuation,
     controller_states: usize,
@@ -186,6 +192,12 @@ impl<'a> Simulation<'a> {
         let environment = &scenario.environment;
         let nominal_body = RigidBody::vehicle(&scenario.vehicle, environment);
         let thrusters = Thrusters::new(&scenario.vehicle.thrusters);
+        let allocator = Allocator::new(
+            &scenario.control.allocation,
+            &thrusters,
+            scenario.control.dofs,
+        )
+        .map_err(|e| e.within("control"))?;
         let stopwatch = Stopwatch::start();
         let reference = scenario
             .trajectory
@@ -225,6 +237,7 @@ impl<'a> Simulation<'a> {
             nominal_body,
             held: Vec::new(),
             thrusters,
+            allocator,
             reference,
             actuation,
             controller_states,
@@ -234,7 +247,10 @@ impl<'a> Simulation<'a> {
             last_body_force: Vector6::zeros(),
             major_calls: 0,
             last_reference: std::cell::Cell::new((f64::NAN, ReferenceSample::default())),
-            metrics: MetricsAccumulator::new(scenario.simulation.step_s),
+            metrics: MetricsAccumulator::new(scenario.simulation.step_s).for_vehicle(
+                scenario.vehicle.thrusters.count(),
+                scenario.control.dofs == ControlledDofs::All,
+            ),
             stopwatch,
             row: Vec::with_capacity(channels.len()),
             trace: Trace::new(
@@ -328,6 +344,9 @@ impl<'a> Simulation<'a> {
             .finish(unstable_onset, self.stopwatch.seconds_since(started));
         if self.estimator.is_some() {
             metrics.values.extend(self.estimation.finish());
+        }
+        if !self.allocator.is_direct() {
+            metrics.values.extend(self.allocator.report());
         }
         let mut series = Vec::new();
         if let Actuation::Feedback(controller) = &self.actuation {
@@ -442,11 +461,11 @@ impl<'a> Simulation<'a> {
     }
 
     /// The thrust the motors give at `x`: the commanded one, or the plant's thrust state.
-    fn applied_thrust(&self, x: &Augmented, command: &ThrustCommand) -> Vector4<f64> {
+    fn applied_thrust(&self, x: &Augmented, command: &ThrustCommand) -> ThrustVector {
         if self.thruster_dynamics.is_none() {
             command.thrust
         } else {
-            x.fixed_rows::<4>(THRUST_STATE).into_owned()
+            x.fixed_rows::<MAX_THRUSTERS>(THRUST_STATE).into_owned()
         }
     }
 
@@ -461,7 +480,8 @@ impl<'a> Simulation<'a> {
         };
         if stage == 0 {
             if !self.thruster_dynamics.is_none() {
-                let applied = state.fixed_rows::<4>(THRUST_STATE).into_owned();
+                let applied: ThrustVector =
+                    state.fixed_rows::<MAX_THRUSTERS>(THRUST_STATE).into_owned();
                 self.last_body_force = self.thrusters.generalised_force(&applied);
             }
             self.applied_force_inertial = inertial_force(
@@ -513,13 +533,16 @@ impl<'a> Simulation<'a> {
             }
             Actuation::Feedback(_) => self.held_force,
         };
-        let command = match &self.actuation {
-            Actuation::Voltages(open_loop) => open_loop.command_at(&self.thrusters, time),
-            Actuation::Feedback(_) => self.thrusters.command(&body_force_4dof(
-                self.scenario.control.force_transform,
-                &seen.attitude,
-                &force_inertial,
-            )),
+        let roll_pitch_force = match &self.scenario.control.roll_pitch_hold {
+            Some(hold) if self.scenario.control.dofs == ControlledDofs::All => {
+                hold.force(&seen.pose, &seen.pose_rate)
+            }
+            _ => [0.0; 2],
+        };
+        let command = if let Actuation::Voltages(open_loop) = &self.actuation {
+            open_loop.command_at(&self.thrusters, time)
+        } else {
+            self.allocate(&seen.attitude, &force_inertial, roll_pitch_force)
         };
         let body_force = self
             .thrusters
@@ -531,9 +554,38 @@ impl<'a> Simulation<'a> {
             control_error,
             control_error_rate,
             force_inertial,
+            roll_pitch_force,
             command,
             body_force,
         }
+    }
+
+    /// τ_η,d → τ_d (21) → thrusters: the paper's T₄⁻¹ (22), or the allocator over the controlled DOFs.
+    fn allocate(
+        &mut self,
+        attitude: &Attitude,
+        force_inertial: &Vector4<f64>,
+        [roll, pitch]: [f64; 2],
+    ) -> ThrustCommand {
+        let transform = self.scenario.control.force_transform;
+        if self.allocator.is_direct() {
+            return self
+                .thrusters
+                .command(&body_force_4dof(transform, attitude, force_inertial));
+        }
+        let body = match self.scenario.control.dofs {
+            ControlledDofs::XyzYaw => {
+                let f = body_force_4dof(transform, attitude, force_inertial);
+                Vector6::new(f[0], f[1], f[2], 0.0, 0.0, f[3])
+            }
+            ControlledDofs::All => {
+                let f = force_inertial;
+                let six = Vector6::new(f[0], f[1], f[2], roll, pitch, f[3]);
+                body_force_6dof(transform, attitude, &six)
+            }
+        };
+        let allocation = self.allocator.allocate(&body);
+        self.thrusters.drive(&allocation.thrust)
     }
 
     fn reference_at(&self, time: f64) -> ReferenceSample {
@@ -597,13 +649,14 @@ impl<'a> Simulation<'a> {
         let body_force = if self.thruster_dynamics.is_none() {
             output.body_force
         } else {
-            let applied = x.fixed_rows::<4>(THRUST_STATE).into_owned();
+            let applied: ThrustVector = x.fixed_rows::<MAX_THRUSTERS>(THRUST_STATE).into_owned();
             let rate = self.thruster_dynamics.thrust_rate(
                 &output.command.thrust,
                 &applied,
                 self.scenario.simulation.step_s,
             );
-            d.fixed_rows_mut::<4>(THRUST_STATE).copy_from(&rate);
+            d.fixed_rows_mut::<MAX_THRUSTERS>(THRUST_STATE)
+                .copy_from(&rate);
             self.thrusters.generalised_force(&applied)
         };
         let plant_rate = dynamics::state_derivative_at(
@@ -670,9 +723,10 @@ impl<'a> Simulation<'a> {
         let thrust_signal = match self.scenario.metrics.thrust_signal {
             ThrustSignal::Applied => applied,
             ThrustSignal::Desired => match &self.scenario.metrics.desired_thrust_limits_n {
-                Some(limits) => {
-                    Vector4::from_fn(|i, _| c.desired_thrust[i].clamp(limits[i][0], limits[i][1]))
-                }
+                Some(limits) => ThrustVector::from_fn(|i, _| match limits.get(i) {
+                    Some([lo, hi]) => c.desired_thrust[i].clamp(*lo, *hi),
+                    None => 0.0,
+                }),
                 None => c.desired_thrust,
             },
         };
@@ -697,6 +751,7 @@ impl<'a> Simulation<'a> {
             reference: &output.reference,
             error: &output.error,
             force_inertial: &output.force_inertial,
+            roll_pitch_force: &output.roll_pitch_force,
             command: &command,
             payloads_held: self.held.len(),
             estimate: self.estimate.as_ref().map(|e| e.as_slice()),

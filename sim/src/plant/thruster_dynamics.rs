@@ -3,7 +3,7 @@
 //! to be achievable in practice due to the inertia associated with the spinning rotors" is what
 //! these model. The applied thrust is a plant state, integrated in the RK4 step with η and ν.
 
-use nalgebra::Vector4;
+use nalgebra::SVector;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{SpecError, check};
@@ -64,15 +64,15 @@ impl ThrusterDynamics {
 
     /// ḟ of the applied thrust `applied` towards `commanded`. `step_s` is the plant step: a pure
     /// rate limit closes the gap with gain 1/Δt (RK4 is stable there: λΔt = −1).
-    pub fn thrust_rate(
+    pub fn thrust_rate<const N: usize>(
         &self,
-        commanded: &Vector4<f64>,
-        applied: &Vector4<f64>,
+        commanded: &SVector<f64, N>,
+        applied: &SVector<f64, N>,
         step_s: f64,
-    ) -> Vector4<f64> {
+    ) -> SVector<f64, N> {
         let gap = commanded - applied;
         match *self {
-            ThrusterDynamics::None => Vector4::zeros(),
+            ThrusterDynamics::None => SVector::zeros(),
             ThrusterDynamics::FirstOrder { time_constant_s } => gap / time_constant_s,
             ThrusterDynamics::RateLimit { max_rate_n_per_s } => {
                 (gap / step_s).map(|v| v.clamp(-max_rate_n_per_s, max_rate_n_per_s))
@@ -89,7 +89,7 @@ impl ThrusterDynamics {
 mod tests {
     use super::*;
     use crate::plant::dynamics::rk4_step;
-    use nalgebra::SVector;
+    use nalgebra::Vector4;
 
     fn step_response(d: ThrusterDynamics, dt: f64, until: f64) -> f64 {
         let command = Vector4::repeat(100.0);

@@ -58,7 +58,23 @@ impl VehicleParams {
         check::all_non_negative("added_mass", &self.added_mass)?;
         check::all_non_negative("linear_damping", &self.linear_damping)?;
         check::all_non_negative("quadratic_damping", &self.quadratic_damping)?;
+        self.check_mass_matrix()?;
         self.thrusters.validate().map_err(|e| e.within("thrusters"))
+    }
+
+    /// M = M_B + M_A of eq. (5) must be symmetric positive definite: (M_B + M_A)⁻¹ drives ν̇.
+    fn check_mass_matrix(&self) -> Result<(), SpecError> {
+        let env = Environment::default();
+        let body = crate::plant::body::RigidBody::vehicle(self, &env);
+        let m = body.mass_matrix();
+        let smallest = m.symmetric_eigen().eigenvalues.min();
+        if !(smallest > 0.0) {
+            return Err(SpecError::new(
+                "added_mass",
+                format!("M_B + M_A must be positive definite (smallest eigenvalue {smallest})"),
+            ));
+        }
+        Ok(())
     }
 }
 
