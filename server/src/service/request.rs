@@ -38,6 +38,8 @@ pub struct RunRequest {
     pub controller: Option<String>,
     /// With a preset: text (default) | authors.
     pub variant: Option<String>,
+    /// With a preset: the vehicle preset, kaxan (default, the paper's) | bluerov2_heavy.
+    pub vehicle: Option<String>,
     /// A JSON merge patch (RFC 7396) applied to the scenario.
     #[schema(value_type = Option<Object>)]
     pub overrides: Option<Value>,
@@ -61,6 +63,9 @@ pub struct ExperimentRequest {
     pub preset: Option<String>,
     pub variant: Option<String>,
     pub controller: Option<String>,
+    /// With a preset: the vehicle preset, kaxan (default) | bluerov2_heavy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle: Option<String>,
     /// A base scenario (JSON), instead of a preset.
     #[schema(value_type = Option<Object>)]
     pub base: Option<Value>,
@@ -157,6 +162,7 @@ pub fn resolve_run(request: &RunRequest) -> Result<ResolvedRun, ServiceError> {
         request.preset.as_deref(),
         request.controller.as_deref(),
         request.variant.as_deref(),
+        request.vehicle.as_deref(),
     )?;
     let scenario = match &request.overrides {
         Some(patch) => patched(&scenario, patch, "overrides")?,
@@ -172,6 +178,7 @@ fn base_scenario(
     preset: Option<&str>,
     controller: Option<&str>,
     variant: Option<&str>,
+    vehicle: Option<&str>,
 ) -> Result<Value, ServiceError> {
     match (scenario, preset) {
         (Some(_), Some(_)) => Err(ServiceError::invalid(
@@ -192,6 +199,12 @@ fn base_scenario(
             if variant.is_some() {
                 return Err(ServiceError::invalid("variant", "only with preset"));
             }
+            if vehicle.is_some() {
+                return Err(ServiceError::invalid(
+                    "vehicle",
+                    "only with preset (set the scenario's vehicle instead)",
+                ));
+            }
             if !value.is_object() {
                 return Err(ServiceError::invalid(
                     scenario_field,
@@ -201,7 +214,7 @@ fn base_scenario(
             Ok(value.clone())
         }
         (None, Some(name)) => {
-            let scenario = presets::preset(name, controller, variant)
+            let scenario = presets::preset_on(name, controller, variant, vehicle)
                 .map_err(|e| ServiceError::spec(e, ""))?;
             Ok(scenario.to_value())
         }
@@ -348,8 +361,12 @@ pub fn for_each_experiment_run(
                 "give preset (a suite), or base or preset with controller, with runs or sweep",
             ));
         };
-        let suite = presets::suite(preset, request.variant.as_deref())
-            .map_err(|e| ServiceError::spec(e, ""))?;
+        let suite = presets::suite_on(
+            preset,
+            request.variant.as_deref(),
+            request.vehicle.as_deref(),
+        )
+        .map_err(|e| ServiceError::spec(e, ""))?;
         for (label, scenario) in suite {
             emit(ResolvedRun::new(Some(label), scenario))?;
         }
@@ -364,6 +381,7 @@ pub fn for_each_experiment_run(
             .as_deref()
             .or(request.preset.as_ref().map(|_| "pid")),
         request.variant.as_deref(),
+        request.vehicle.as_deref(),
     )?;
     if let Some(runs) = &request.runs {
         if runs.is_empty() {
@@ -629,6 +647,31 @@ mod tests {
         request.overrides = Some(serde_json::json!({"simulation": {"step_s": 0.0}}));
         let error = resolve_run(&request).unwrap_err();
         assert_eq!(error.field(), Some("scenario.simulation.step_s"), "{error}");
+    }
+
+    #[test]
+    fn a_preset_on_the_bluerov2_heavy_resolves_and_an_unknown_vehicle_is_named() {
+        let request: RunRequest = serde_json::from_value(serde_json::json!({
+            "preset": "paper", "controller": "mpc", "vehicle": "bluerov2_heavy"
+        }))
+        .unwrap();
+        let run = resolve_run(&request).unwrap();
+        assert_eq!(run.scenario.vehicle.thrusters.count(), 8);
+        assert_eq!(run.scenario.vehicle.mass_kg, 13.5);
+        let kaxan = resolve_run(&paper_request("mpc")).unwrap();
+        assert_ne!(run.scenario_hash, kaxan.scenario_hash);
+        let mut wrong = paper_request("pid");
+        wrong.vehicle = Some("nautilus".into());
+        assert_eq!(resolve_run(&wrong).unwrap_err().field(), Some("vehicle"));
+        let mut without_preset = RunRequest {
+            scenario: Some(kaxan.scenario.to_value()),
+            ..Default::default()
+        };
+        without_preset.vehicle = Some("bluerov2_heavy".into());
+        assert_eq!(
+            resolve_run(&without_preset).unwrap_err().field(),
+            Some("vehicle")
+        );
     }
 
     #[test]

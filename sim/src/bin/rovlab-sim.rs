@@ -19,11 +19,17 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Print a preset scenario as JSON, every parameter resolved.
+    /// Print a preset scenario as JSON, every parameter resolved (`preset vehicle NAME`: a
+    /// vehicle's parameters, to edit into your own).
     Preset {
-        /// paper | paper-noise (the paper's run with sensors, an EKF and lagging thrusters)
+        /// paper | paper-noise (the paper's run with sensors, an EKF and lagging thrusters) | vehicle
         #[arg(default_value = "paper")]
         name: String,
+        /// With `vehicle`: the vehicle preset (see `rovlab-sim vehicles`).
+        target: Option<String>,
+        /// The vehicle the run uses: kaxan (the paper's) | bluerov2_heavy
+        #[arg(long, default_value = "kaxan")]
+        vehicle: String,
         /// pid | mf_hosmc | mf_hosmc_aw | mpc | ampc | open_loop
         #[arg(long, default_value = "pid")]
         controller: String,
@@ -38,8 +44,13 @@ enum Command {
         #[arg(long)]
         trace: Option<std::path::PathBuf>,
     },
+    /// List the vehicle presets.
+    Vehicles,
     /// Run the paper suite and print Table 1.
     Table {
+        /// kaxan (the paper's) | bluerov2_heavy
+        #[arg(long, default_value = "kaxan")]
+        vehicle: String,
         #[arg(long, default_value = "text")]
         variant: String,
         #[arg(long, value_enum, default_value_t = UnitsArg::Si)]
@@ -75,15 +86,44 @@ fn execute(command: Command) -> Result<(), String> {
     match command {
         Command::Preset {
             name,
+            target,
+            vehicle,
             controller,
             variant,
+        } if name == "vehicle" => {
+            let _ = (vehicle, controller, variant);
+            let name = target.ok_or("give the vehicle: rovlab-sim preset vehicle NAME")?;
+            let (params, environment) = presets::vehicle(&name).map_err(|e| e.to_string())?;
+            let json = serde_json::json!({"vehicle": params, "environment": environment});
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&json).map_err(|e| e.to_string())?
+            );
+        }
+        Command::Preset {
+            name,
+            vehicle,
+            controller,
+            variant,
+            ..
         } => {
-            let scenario = presets::preset(&name, Some(&controller), Some(&variant))
-                .map_err(|e| e.to_string())?;
+            let scenario =
+                presets::preset_on(&name, Some(&controller), Some(&variant), Some(&vehicle))
+                    .map_err(|e| e.to_string())?;
             println!(
                 "{}",
                 serde_json::to_string_pretty(&scenario).map_err(|e| e.to_string())?
             );
+        }
+        Command::Vehicles => {
+            for name in presets::VEHICLES {
+                let (params, _) = presets::vehicle(name).map_err(|e| e.to_string())?;
+                println!(
+                    "{name}\t{} thrusters\t{} kg",
+                    params.thrusters.count(),
+                    params.mass_kg
+                );
+            }
         }
         Command::Run { scenario, trace } => {
             let text = std::fs::read_to_string(&scenario)
@@ -103,11 +143,13 @@ fn execute(command: Command) -> Result<(), String> {
             );
         }
         Command::Table {
+            vehicle,
             variant,
             units,
             format,
         } => {
-            let suite = presets::suite("paper", Some(&variant)).map_err(|e| e.to_string())?;
+            let suite = presets::suite_on("paper", Some(&variant), Some(&vehicle))
+                .map_err(|e| e.to_string())?;
             let mut results = Vec::new();
             for (label, scenario) in &suite {
                 let result = rovlab_sim::run(scenario).map_err(|e| format!("{label}: {e}"))?;

@@ -56,6 +56,8 @@ pub enum AllocationSpec {
         weights: Option<Vec<f64>>,
         /// ρ: how much more a unit of unmet force costs than a thruster at full range.
         residual_weight: f64,
+        /// How much more a unit of unmet moment (N·m) costs than a unit of unmet force (N).
+        moment_weight: f64,
         max_iterations: u32,
     },
 }
@@ -65,11 +67,12 @@ impl AllocationSpec {
         *self == AllocationSpec::Auto
     }
 
-    /// The QP with its default weights: ρ = 10⁶ (N⁻²).
+    /// The QP with its default weights: ρ = 10⁶ (N⁻²), moments weighted [`MOMENT_WEIGHT`].
     pub fn qp() -> Self {
         AllocationSpec::Qp {
             weights: None,
             residual_weight: 1e6,
+            moment_weight: MOMENT_WEIGHT,
             max_iterations: 50,
         }
     }
@@ -81,9 +84,11 @@ impl AllocationSpec {
             AllocationSpec::Qp {
                 weights,
                 residual_weight,
+                moment_weight,
                 max_iterations,
             } => {
                 check::in_range("residual_weight", *residual_weight, 1e-3, 1e12)?;
+                check::in_range("moment_weight", *moment_weight, 1e-6, 1e6)?;
                 if *max_iterations == 0 || *max_iterations > 10_000 {
                     return Err(SpecError::new("max_iterations", "must be 1 to 10000"));
                 }
@@ -105,11 +110,16 @@ impl AllocationSpec {
     }
 }
 
+/// Unmet moment costs this much more per (N·m)² than unmet force per N²: 1 N·m counts as 10 N,
+/// the force at a 0.1 m arm (thruster arms are 0.1-0.2 m on ROVs of this size), so a saturated
+/// allocation gives up translation before attitude.
+pub const MOMENT_WEIGHT: f64 = 100.0;
+
 /// One allocation: the thrusts and how well they meet the demand.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Allocation {
     pub thrust: ThrustVector,
-    /// ‖B·f − τ‖ over the controlled rows (N, N·m).
+    /// ‖B·f − τ‖ over the controlled rows, moment rows scaled by √`moment_weight` (QP only).
     pub residual: f64,
 }
 
@@ -125,8 +135,9 @@ pub struct Allocator {
     method: Method,
     rows: Vec<usize>,
     count: usize,
-    /// B: the controlled rows of T (m×N).
+    /// B: the controlled rows of T (m×N), moment rows scaled by √moment_weight.
     b: DMatrix<f64>,
+    row_scale: Vec<f64>,
     /// The weighted pseudo-inverse, zero columns for rows not controlled (MAX×6).
     pseudo_inverse: SMatrix<f64, MAX_THRUSTERS, 6>,
     weights: Vec<f64>,
@@ -151,6 +162,15 @@ impl Allocator {
         let count = thrusters.count();
         let t = thrusters.allocation();
         let b = DMatrix::from_fn(rows.len(), count, |r, c| t[(rows[r], c)]);
+        let moment_weight = match spec {
+            AllocationSpec::Qp { moment_weight, .. } => *moment_weight,
+            _ => 1.0,
+        };
+        let row_scale: Vec<f64> = rows
+            .iter()
+            .map(|r| if *r >= 3 { moment_weight.sqrt() } else { 1.0 })
+            .collect();
+        let scaled_b = DMatrix::from_fn(rows.len(), count, |r, c| b[(r, c)] * row_scale[r]);
         let weights = match spec {
             AllocationSpec::PseudoInverse { weights: Some(w) }
             | AllocationSpec::Qp {
@@ -179,7 +199,7 @@ impl Allocator {
                 let range: Vec<(f64, f64)> =
                     (0..count).map(|i| thrusters.thrust_range(i)).collect();
                 Method::Qp(Box::new(QpAllocator::new(
-                    &b,
+                    &scaled_b,
                     &weights,
                     &range,
                     *residual_weight,
@@ -204,7 +224,8 @@ impl Allocator {
             method,
             rows,
             count,
-            b,
+            b: scaled_b,
+            row_scale,
             pseudo_inverse,
             weights,
             range: (0..count).map(|i| thrusters.thrust_range(i)).collect(),
@@ -224,10 +245,10 @@ impl Allocator {
         self.calls += 1;
         let f = self.pseudo_inverse * body_force;
         let within = (0..self.count).all(|i| f[i] >= self.range[i].0 && f[i] <= self.range[i].1);
+        let demand = self.demand(body_force);
         let allocation = match &mut self.method {
             Method::Qp(qp) if !within => {
                 self.qp_solves += 1;
-                let demand = DVector::from_fn(self.rows.len(), |k, _| body_force[self.rows[k]]);
                 let solved = qp.solve(&demand).unwrap_or_else(|| clip(&f, &self.range));
                 let polished = polish(&self.b, &self.weights, &self.range, &solved, &demand);
                 let best = match polished {
@@ -241,22 +262,21 @@ impl Allocator {
                 };
                 self.finish(best, &demand)
             }
-            _ => {
-                let demand = DVector::from_fn(self.rows.len(), |k, _| body_force[self.rows[k]]);
-                self.finish(f, &demand)
-            }
+            _ => self.finish(f, &demand),
         };
-        let demand_norm = self
-            .rows
-            .iter()
-            .map(|r| body_force[*r].powi(2))
-            .sum::<f64>()
-            .sqrt();
+        let demand_norm = demand.norm();
         let out_of_range = !within && !matches!(self.method, Method::Qp(_));
         if allocation.residual > FEASIBLE_TOLERANCE * (1.0 + demand_norm) || out_of_range {
             self.infeasible += 1;
         }
         allocation
+    }
+
+    /// τ over the controlled rows, scaled as B.
+    fn demand(&self, body_force: &Vector6<f64>) -> DVector<f64> {
+        DVector::from_fn(self.rows.len(), |k, _| {
+            body_force[self.rows[k]] * self.row_scale[k]
+        })
     }
 
     fn finish(&self, thrust: ThrustVector, demand: &DVector<f64>) -> Allocation {
@@ -268,7 +288,7 @@ impl Allocator {
 
     /// The pseudo-inverse allocation clipped to each thruster's range (the baseline the QP beats).
     pub fn clipped_pseudo_inverse(&self, body_force: &Vector6<f64>) -> Allocation {
-        let demand = DVector::from_fn(self.rows.len(), |k, _| body_force[self.rows[k]]);
+        let demand = self.demand(body_force);
         self.finish(
             clip(&(self.pseudo_inverse * body_force), &self.range),
             &demand,

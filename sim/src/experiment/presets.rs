@@ -2,10 +2,14 @@
 //! published implementation ran them (`authors`). Every difference is an ordinary option of the
 //! scenario; a variant is only a choice of values (see `docs/MODEL.md`).
 
+use crate::control::RollPitchHold;
 use crate::control::adaptive_mpc::AdaptiveMpcSettings;
+use crate::control::allocation::{AllocationSpec, ControlledDofs};
 use crate::control::mpc::MpcSettings;
 use crate::control::pid::PidSettings;
+use crate::control::sliding_mode::SignIntegral;
 use crate::control::sliding_mode::SlidingModeSettings;
+use crate::control::system_id::ParameterCoupling;
 use crate::error::SpecError;
 use crate::estimation::ekf::{EkfSettings, EstimatorSpec};
 use crate::estimation::sensors::SensorSpec;
@@ -13,7 +17,8 @@ use crate::experiment::scenario::{
     ControlOptions, ControllerSpec, Evaluation, EventHandling, MetricsSettings, OpenLoopSettings,
     PayloadAction, PayloadEvent, Scenario, SimulationSettings, StabilityCriteria, ThrustSignal,
 };
-use crate::plant::payload::{InertiaTransfer, PayloadParams, PayloadShape};
+use crate::plant::bluerov2;
+use crate::plant::payload::{InertiaTransfer, PayloadParams, PayloadShape, SphereParams};
 use crate::plant::thruster_dynamics::ThrusterDynamics;
 use crate::plant::thrusters::cubic;
 use crate::plant::vehicle::{Environment, VehicleParams};
@@ -29,6 +34,15 @@ pub const PAPER_NOISE_SEED: u64 = 201_611;
 /// T200-class rotor's lag (Yoerger, Cooke & Slotine 1990 show the lag, not this number; the T200
 /// datasheet gives none). See docs/MODEL.md.
 pub const PAPER_NOISE_THRUSTER_TAU_S: f64 = 0.2;
+/// Vehicle presets: the paper's Kaxan and the BlueROV2 Heavy of von Benzon et al. (2022).
+pub const VEHICLES: [&str; 2] = ["kaxan", "bluerov2_heavy"];
+/// The Heavy's payload: a sphere of the paper's density whose net weight is this fraction of the
+/// four vertical thrusters' upward thrust (4 × 30.4 N): one thruster's worth, 30.4 N.
+pub const HEAVY_PAYLOAD_THRUST_FRACTION: f64 = 0.25;
+/// Where the Heavy holds it (m, body z): under the frame (its height is 0.254 m), in line with the
+/// centres of gravity and buoyancy as Section 2.3 assumes.
+pub const HEAVY_PAYLOAD_DEPTH_M: f64 = 0.25;
+
 /// Variants of the paper preset.
 pub const VARIANTS: [&str; 2] = ["text", "authors"];
 
@@ -63,19 +77,147 @@ pub fn preset(
     controller: Option<&str>,
     variant: Option<&str>,
 ) -> Result<Scenario, SpecError> {
-    let variant = Variant::parse(variant)?;
-    match name {
-        "paper" => paper(controller.unwrap_or("pid"), variant),
-        "paper-noise" => paper_noise(controller.unwrap_or("pid"), variant),
+    preset_on(name, controller, variant, None)
+}
+
+/// A preset on a vehicle preset (`None` or `kaxan`: the paper's).
+pub fn preset_on(
+    name: &str,
+    controller: Option<&str>,
+    variant: Option<&str>,
+    vehicle: Option<&str>,
+) -> Result<Scenario, SpecError> {
+    let parsed = Variant::parse(variant)?;
+    let mut scenario = match name {
+        "paper" => paper(controller.unwrap_or("pid"), parsed),
+        "paper-noise" => paper_noise(controller.unwrap_or("pid"), parsed),
         _ => Err(SpecError::new(
             "preset",
             format!("unknown preset; known: {}", PRESETS.join(", ")),
         )),
+    }?;
+    match vehicle.unwrap_or("kaxan") {
+        "kaxan" => {}
+        "bluerov2_heavy" => {
+            if parsed == Variant::Authors {
+                return Err(SpecError::new(
+                    "variant",
+                    "authors is the Kaxan's implementation; use text with bluerov2_heavy",
+                ));
+            }
+            on_heavy(&mut scenario, controller.unwrap_or("pid"))?;
+        }
+        _ => return Err(unknown_vehicle()),
+    }
+    Ok(scenario)
+}
+
+fn unknown_vehicle() -> SpecError {
+    SpecError::new(
+        "vehicle",
+        format!("unknown vehicle; known: {}", VEHICLES.join(", ")),
+    )
+}
+
+/// A vehicle preset's parameters with the environment it was identified in.
+pub fn vehicle(name: &str) -> Result<(VehicleParams, Environment), SpecError> {
+    match name {
+        "kaxan" => {
+            let environment = Environment::default();
+            Ok((VehicleParams::kaxan(&environment), environment))
+        }
+        "bluerov2_heavy" => Ok((bluerov2::vehicle(), bluerov2::environment())),
+        _ => Err(unknown_vehicle()),
     }
 }
 
+/// The paper's run moved to the BlueROV2 Heavy: its parameters and water, a payload it can lift,
+/// all six DOFs controlled with a QP allocation, and gains tuned for it.
+fn on_heavy(s: &mut Scenario, controller: &str) -> Result<(), SpecError> {
+    let (vehicle, environment) = vehicle("bluerov2_heavy")?;
+    let dynamics = s.vehicle.thrusters.dynamics;
+    s.vehicle = vehicle;
+    s.vehicle.thrusters.dynamics = dynamics;
+    s.environment = environment;
+    s.payloads = vec![heavy_sphere(&s.environment)];
+    s.control.dofs = ControlledDofs::All;
+    s.control.roll_pitch_hold = Some(HEAVY_ROLL_PITCH_HOLD);
+    s.control.allocation = AllocationSpec::qp();
+    s.controller = heavy_controller(controller)?;
+    Ok(())
+}
+
+/// The paper's sphere material (1415 kg/m³) with the radius that gives a net weight of
+/// [`HEAVY_PAYLOAD_THRUST_FRACTION`] of the vertical thrust.
+pub fn heavy_sphere(environment: &Environment) -> PayloadParams {
+    let density = SphereParams::paper().density_kg_m3;
+    let vertical_thrust = 4.0 * 30.4;
+    let net_weight = HEAVY_PAYLOAD_THRUST_FRACTION * vertical_thrust;
+    let volume =
+        net_weight / ((density - environment.water_density_kg_m3) * environment.gravity_m_s2);
+    let radius_m = (volume * 3.0 / (4.0 * std::f64::consts::PI)).cbrt();
+    PayloadParams {
+        name: "sphere".into(),
+        position_m: [0.0, 0.0, HEAVY_PAYLOAD_DEPTH_M],
+        shape: PayloadShape::Sphere(SphereParams {
+            radius_m,
+            ..SphereParams::paper()
+        }),
+        ..PayloadParams::paper_sphere()
+    }
+}
+
+/// Roll and pitch hold of the Heavy: ω ≈ 7 rad/s, ζ ≈ 0.8 on I_x + K_ṗ = 0.45 kg·m².
+pub const HEAVY_ROLL_PITCH_HOLD: RollPitchHold = RollPitchHold {
+    kp: [20.0, 20.0],
+    kd: [5.0, 5.0],
+};
+
+/// The five controllers with gains for the Heavy (docs/MODEL.md lists them and why).
+fn heavy_controller(name: &str) -> Result<ControllerSpec, SpecError> {
+    let mut spec = paper_controller(name)?;
+    match &mut spec {
+        ControllerSpec::Pid(pid) => {
+            pid.kp = HEAVY_PID_KP;
+            pid.ki = HEAVY_PID_KI;
+            pid.kd = HEAVY_PID_KD;
+        }
+        ControllerSpec::MfHosmc(smc) => {
+            smc.k_tau = HEAVY_SMC_K_TAU;
+            smc.ki = HEAVY_SMC_KI;
+            smc.sign_integral = SignIntegral::Time;
+        }
+        ControllerSpec::OpenLoop(open_loop) => open_loop.voltages = vec![0.0; 8],
+        ControllerSpec::Ampc(ampc) => ampc.parameter_coupling = ParameterCoupling::Diagonal,
+        _ => {}
+    }
+    Ok(spec)
+}
+
+/// PID on the Heavy: K_p ≈ 15·M per DOF (M = 20, 21, 32 kg, 0.59 kg·m²: ω ≈ 3.9 rad/s, twice the
+/// paper's on the Kaxan), K_d for ζ ≈ 0.5 (its damping is quadratic, small at tracking speeds),
+/// K_i ≈ K_p/15. Halving K_p and K_d gives 1.5× the RMSE; the thrusters still have 5× margin.
+pub const HEAVY_PID_KP: [f64; 4] = [300.0, 300.0, 450.0, 30.0];
+pub const HEAVY_PID_KI: [f64; 4] = [20.0, 20.0, 40.0, 3.0];
+pub const HEAVY_PID_KD: [f64; 4] = [80.0, 80.0, 120.0, 5.0];
+/// MF-HOSMC on the Heavy: K_τ scaled from (41c) by the mass ratio; K_i,sm so that the clamped
+/// sign integral (±1) can hold the 30.4 N payload (K_τ·K_i = 39 N in heave).
+pub const HEAVY_SMC_K_TAU: [f64; 4] = [80.0, 80.0, 130.0, 3.0];
+pub const HEAVY_SMC_KI: [f64; 4] = [0.3; 4];
+
+/// Variants of the paper preset.
+
 /// A suite of runs labelled by controller: `paper` is Table 1's five columns.
 pub fn suite(name: &str, variant: Option<&str>) -> Result<Vec<(String, Scenario)>, SpecError> {
+    suite_on(name, variant, None)
+}
+
+/// [`suite`] on a vehicle preset.
+pub fn suite_on(
+    name: &str,
+    variant: Option<&str>,
+    vehicle: Option<&str>,
+) -> Result<Vec<(String, Scenario)>, SpecError> {
     if !PRESETS.contains(&name) {
         return Err(SpecError::new(
             "preset",
@@ -85,7 +227,7 @@ pub fn suite(name: &str, variant: Option<&str>) -> Result<Vec<(String, Scenario)
     PAPER_CONTROLLERS
         .iter()
         .map(|c| {
-            let s = preset(name, Some(c), variant)?;
+            let s = preset_on(name, Some(c), variant, vehicle)?;
             Ok((s.controller_label(), s))
         })
         .collect()

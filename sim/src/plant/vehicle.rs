@@ -55,7 +55,8 @@ impl VehicleParams {
         for (i, v) in self.inertia_kg_m2.iter().enumerate() {
             check::positive(&format!("inertia_kg_m2[{i}]"), *v)?;
         }
-        check::all_non_negative("added_mass", &self.added_mass)?;
+        // Added-mass entries may be negative as long as M_B + M_A stays positive definite.
+        check::all_finite("added_mass", &self.added_mass)?;
         check::all_non_negative("linear_damping", &self.linear_damping)?;
         check::all_non_negative("quadratic_damping", &self.quadratic_damping)?;
         self.check_mass_matrix()?;
