@@ -44,27 +44,45 @@ pub struct ComparisonTable {
 
 /// Table 1's rows: (metric key, SI label, paper label).
 pub(crate) fn table_one_rows() -> Vec<(String, String, String)> {
+    table_one_rows_for(4, false)
+}
+
+/// Table 1's rows for a vehicle with `thrusters` thrusters, with roll and pitch rows when
+/// `roll_pitch` (all six DOFs controlled).
+pub(crate) fn table_one_rows_for(
+    thrusters: usize,
+    roll_pitch: bool,
+) -> Vec<(String, String, String)> {
     let mut rows = vec![(
         "compute_seconds".to_string(),
         "t_comp (s)".to_string(),
         "t_comp (s)".to_string(),
     )];
-    for (dof, unit) in [("x", "m"), ("y", "m"), ("z", "m"), ("psi", "rad")] {
-        let name = if dof == "psi" { "ψ" } else { dof };
+    let mut dofs = vec![("x", "m"), ("y", "m"), ("z", "m"), ("psi", "rad")];
+    if roll_pitch {
+        dofs.extend([("phi", "rad"), ("theta", "rad")]);
+    }
+    for (dof, unit) in dofs {
+        let name = match dof {
+            "psi" => "ψ",
+            "phi" => "φ",
+            "theta" => "θ",
+            _ => dof,
+        };
         rows.push((
             format!("rmse_{dof}"),
             format!("RMSE {name} ({unit})"),
             format!("RMSE {name} ({unit})"),
         ));
     }
-    for i in 1..=4 {
+    for i in 1..=thrusters {
         rows.push((
             format!("rms_thrust_{i}"),
             format!("RMS f_t,{i} (N)"),
             format!("RMS f_t,{i} (kN)"),
         ));
     }
-    for i in 1..=4 {
+    for i in 1..=thrusters {
         rows.push((
             format!("rms_thrust_rate_{i}"),
             format!("RMS df_t,{i}/dt (N/s)"),
@@ -135,7 +153,18 @@ pub fn distinct_headings(headings: Vec<String>) -> Vec<String> {
 /// ([`distinct_headings`]).
 pub fn comparison_table(runs: &[(String, &Metrics)], units: Units) -> ComparisonTable {
     let columns = distinct_headings(runs.iter().map(|(label, _)| label.clone()).collect());
-    let mut rows: Vec<TableRow> = table_one_rows()
+    let thrusters = runs
+        .iter()
+        .map(|(_, m)| {
+            (1..)
+                .take_while(|k| m.values.contains_key(&format!("rms_thrust_{k}")))
+                .count()
+        })
+        .max()
+        .unwrap_or(4)
+        .max(4);
+    let roll_pitch = runs.iter().any(|(_, m)| m.values.contains_key("rmse_phi"));
+    let mut rows: Vec<TableRow> = table_one_rows_for(thrusters, roll_pitch)
         .into_iter()
         .map(|(metric, si_label, paper_label)| {
             let values = runs
