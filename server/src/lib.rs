@@ -10,6 +10,7 @@ pub mod app;
 pub mod clock;
 pub mod config;
 pub mod domain;
+pub mod fixtures;
 pub mod queue;
 pub mod run_control;
 pub mod scenario_patch;

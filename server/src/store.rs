@@ -336,6 +336,11 @@ impl Store {
         &self.writer
     }
 
+    /// The read pool, for the service's reporting queries (metric columns).
+    pub(crate) fn reader(&self) -> &SqlitePool {
+        &self.reader
+    }
+
     pub async fn close(&self) {
         let _ = self.checkpoint().await;
         self.checkpointer.close().await;
@@ -499,34 +504,17 @@ impl Store {
         before_seq: Option<i64>,
         limit: u32,
     ) -> DbResult<Vec<RunRecord>> {
-        let mut query: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
-            "SELECT {RUN_SUMMARY_COLUMNS} FROM runs WHERE 1 = 1"
-        ));
-        if let Some(status) = filter.status {
-            query.push(" AND status = ").push_bind(status.as_str());
-        }
-        if let Some(key) = &filter.controller_key {
-            query.push(" AND controller_key = ").push_bind(key.clone());
-        }
-        if let Some(experiment) = &filter.experiment_id {
-            query
-                .push(" AND experiment_id = ")
-                .push_bind(experiment.clone());
-        }
-        if let Some(tag) = &filter.tag {
-            query
-                .push(" AND seq IN (SELECT run_seq FROM run_tags WHERE tag = ")
-                .push_bind(tag.clone())
-                .push(")");
-        }
-        if let Some(before) = before_seq {
-            query.push(" AND seq < ").push_bind(before);
-        }
-        query
-            .push(" ORDER BY seq DESC LIMIT ")
-            .push_bind(i64::from(limit));
+        let mut query = list_runs_query("", filter, before_seq, limit);
         let rows = query.build().fetch_all(&self.reader).await?;
         rows.iter().map(run_from_row).collect()
+    }
+
+    /// SQLite's plan for [`Store::list_runs`] with `filter`: one `detail` per step (`SEARCH runs
+    /// USING INDEX ...`, `SCAN runs`, ...), so tests can check every filter has an index.
+    pub async fn list_runs_plan(&self, filter: &RunFilter) -> DbResult<Vec<String>> {
+        let mut query = list_runs_query("EXPLAIN QUERY PLAN ", filter, Some(i64::MAX), 50);
+        let rows = query.build().fetch_all(&self.reader).await?;
+        rows.iter().map(|row| row.try_get("detail")).collect()
     }
 
     pub async fn runs_of_experiment(&self, experiment_id: &str) -> DbResult<Vec<RunRecord>> {
@@ -677,6 +665,34 @@ impl Store {
             .collect()
     }
 
+    /// The metrics of every run of an experiment, by run id, in one query.
+    pub async fn metrics_of_experiment(
+        &self,
+        experiment_id: &str,
+    ) -> DbResult<std::collections::HashMap<String, Vec<MetricRow>>> {
+        let rows = sqlx::query(
+            "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
+             WHERE r.experiment_id = ? ORDER BY m.run_id, m.units, m.name",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.reader)
+        .await?;
+        let mut by_run: std::collections::HashMap<String, Vec<MetricRow>> =
+            std::collections::HashMap::new();
+        for row in &rows {
+            let units: String = row.try_get("units")?;
+            by_run
+                .entry(row.try_get("run_id")?)
+                .or_default()
+                .push(MetricRow {
+                    name: row.try_get("name")?,
+                    paper: units == "paper",
+                    value: row.try_get("value")?,
+                });
+        }
+        Ok(by_run)
+    }
+
     pub async fn trace_info(&self, run_id: &str) -> DbResult<Option<TraceInfo>> {
         let row = sqlx::query(
             "SELECT columns_json, derived_json, row_count, chunk_rows, encoding, raw_bytes, stored_bytes FROM traces WHERE run_id = ?",
@@ -775,6 +791,42 @@ impl Store {
             .await?;
         Ok((row.try_get("raw")?, row.try_get("stored")?))
     }
+}
+
+/// The query of a run listing, after `prefix` (empty, or `EXPLAIN QUERY PLAN `).
+fn list_runs_query(
+    prefix: &str,
+    filter: &RunFilter,
+    before_seq: Option<i64>,
+    limit: u32,
+) -> QueryBuilder<Sqlite> {
+    let mut query: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
+        "{prefix}SELECT {RUN_SUMMARY_COLUMNS} FROM runs WHERE 1 = 1"
+    ));
+    if let Some(status) = filter.status {
+        query.push(" AND status = ").push_bind(status.as_str());
+    }
+    if let Some(key) = &filter.controller_key {
+        query.push(" AND controller_key = ").push_bind(key.clone());
+    }
+    if let Some(experiment) = &filter.experiment_id {
+        query
+            .push(" AND experiment_id = ")
+            .push_bind(experiment.clone());
+    }
+    if let Some(tag) = &filter.tag {
+        query
+            .push(" AND seq IN (SELECT run_seq FROM run_tags WHERE tag = ")
+            .push_bind(tag.clone())
+            .push(")");
+    }
+    if let Some(before) = before_seq {
+        query.push(" AND seq < ").push_bind(before);
+    }
+    query
+        .push(" ORDER BY seq DESC LIMIT ")
+        .push_bind(i64::from(limit));
+    query
 }
 
 /// The experiment an idempotency key was used for, when the key is `experiment`'s: the same

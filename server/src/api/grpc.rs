@@ -81,7 +81,7 @@ fn optional(text: String) -> Option<String> {
     (!text.is_empty()).then_some(text)
 }
 
-fn status_pb(status: RunStatus) -> i32 {
+pub(super) fn status_pb(status: RunStatus) -> i32 {
     (match status {
         RunStatus::Queued => pb::RunStatus::Queued,
         RunStatus::Running => pb::RunStatus::Running,
@@ -221,6 +221,42 @@ type GrpcStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl pb::experiments_server::Experiments for GrpcApi {
+    async fn get_metric_columns(
+        &self,
+        request: Request<pb::GetMetricColumnsRequest>,
+    ) -> Result<Response<pb::MetricColumns>, Status> {
+        super::grpc_export::metric_columns(&self.service, request.into_inner())
+            .await
+            .map(Response::new)
+    }
+
+    async fn export_trace(
+        &self,
+        request: Request<pb::GetTraceRequest>,
+    ) -> Result<Response<pb::ArrowData>, Status> {
+        super::grpc_export::export_trace(&self.service, request.into_inner())
+            .await
+            .map(Response::new)
+    }
+
+    async fn export_comparison(
+        &self,
+        request: Request<pb::GetComparisonRequest>,
+    ) -> Result<Response<pb::ArrowData>, Status> {
+        super::grpc_export::export_comparison(&self.service, request.into_inner())
+            .await
+            .map(Response::new)
+    }
+
+    async fn export_metric_columns(
+        &self,
+        request: Request<pb::GetMetricColumnsRequest>,
+    ) -> Result<Response<pb::ArrowData>, Status> {
+        super::grpc_export::export_metric_columns(&self.service, request.into_inner())
+            .await
+            .map(Response::new)
+    }
+
     async fn submit_run(
         &self,
         request: Request<pb::SubmitRunRequest>,

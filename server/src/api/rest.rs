@@ -22,6 +22,7 @@ use rovlab_sim::experiment::table::Units;
 use super::error::{ApiError, Problem};
 use super::extract::{ApiPath, Client};
 use crate::domain::RunStatus;
+use crate::service::export::{self, ExportFormat};
 use crate::service::{
     Comparison, ComparisonRequest, ExperimentRequest, ExperimentView, ListRuns, MetricsView, Page,
     RunEvent, RunRequest, RunSummary, RunView, SeriesView, Service, ServiceError, Submitted,
@@ -51,6 +52,7 @@ pub fn router(service: Service) -> Router {
         .route("/readyz", get(readyz))
         .route("/openapi.json", get(openapi))
         .route("/metrics", get(prometheus))
+        .merge(super::export::router())
         .layer(TimeoutLayer::with_status_code(
             StatusCode::REQUEST_TIMEOUT,
             Duration::from_secs(60),
@@ -75,12 +77,14 @@ pub fn router(service: Service) -> Router {
         submit_run, list_runs, get_run, cancel_run, run_events, run_metrics, run_trace, run_series, submit_experiment,
         list_experiments, get_experiment, experiment_table, compare, healthz, readyz, prometheus,
         super::figures::run_figure, super::figures::experiment_figure, super::figures::compare_figure,
-        super::edits::delete_run, super::edits::edit_run, super::edits::delete_experiment, super::edits::edit_experiment
+        super::edits::delete_run, super::edits::edit_run, super::edits::delete_experiment, super::edits::edit_experiment,
+        super::export::experiment_metrics
     ),
     modifiers(&CommonResponses),
     components(schemas(
         SseRunEvent, RunRequest, ExperimentRequest, Submitted, SubmittedExperiment, RunView, ExperimentView, MetricsView,
-        RunEvent, Problem, crate::service::Deleted, crate::service::EditRequest, TableJson, TraceJson, SeriesView, RunSummary, Page<RunSummary>, Page<ExperimentView>
+        RunEvent, Problem, crate::service::Deleted, crate::service::EditRequest, TableJson, TraceJson, SeriesView, RunSummary, Page<RunSummary>, Page<ExperimentView>,
+        super::export::MetricColumnsJson, super::export::MetricRowJson, super::export::BinaryExport
     ))
 )]
 pub struct ApiDoc;
@@ -464,8 +468,8 @@ struct TraceQuery {
     /// Min/max downsampling to at most this many points (not 1); 0 or absent is full resolution.
     #[param(value_type = Option<u32>)]
     max_points: Option<String>,
-    /// json (default) | csv
-    #[param(pattern = "^(json|csv)$")]
+    /// json (default) | csv | arrow (Arrow IPC stream) | parquet
+    #[param(pattern = "^(json|csv|arrow|parquet)$")]
     format: Option<String>,
 }
 
@@ -541,14 +545,19 @@ pub fn buffered_trace_body(data: TraceData, csv: bool) -> Vec<u8> {
 /// The stored trace: full resolution by default, a time window, min/max downsampling.
 #[utoipa::path(
     get, path = "/v1/runs/{id}/trace", params(("id" = String, Path), TraceQuery),
-    responses((status = 200, description = "The trace (format=json), or CSV (format=csv)", content((TraceJson = "application/json"), (String = "text/csv"))), (status = 404, body = Problem, content_type = "application/problem+json"), (status = 409, body = Problem, content_type = "application/problem+json"), (status = 422, body = Problem, content_type = "application/problem+json"))
+    responses((status = 200, description = "The trace (format=json), or CSV, Arrow IPC (stream) or Parquet", content((TraceJson = "application/json"), (String = "text/csv"), (super::export::BinaryExport = "application/vnd.apache.arrow.stream"), (super::export::BinaryExport = "application/vnd.apache.parquet"))), (status = 404, body = Problem, content_type = "application/problem+json"), (status = 409, body = Problem, content_type = "application/problem+json"), (status = 422, body = Problem, content_type = "application/problem+json"))
 )]
 async fn run_trace(
     State(service): State<Service>,
     ApiPath(id): ApiPath<String>,
     Params(query): Params<TraceQuery>,
 ) -> ApiResult<Response> {
-    let format = parse_format(query.format.as_deref(), &[Format::Json, Format::Csv])?;
+    let binary = super::export::binary_format(query.format.as_deref());
+    let format = match binary {
+        Some(_) => Format::Json,
+        None => parse_format(query.format.as_deref(), &[Format::Json, Format::Csv])
+            .map_err(with_binary_formats)?,
+    };
     let request = TraceRequest {
         channels: comma_list(query.channels.as_deref()),
         from_s: parse_number("from", query.from.as_deref(), "must be a number of seconds")?,
@@ -560,7 +569,9 @@ async fn run_trace(
         )?
         .unwrap_or(0),
     };
-    if let Some(blocks) = service.trace_blocks(&id, &request).await? {
+    if binary.is_none()
+        && let Some(blocks) = service.trace_blocks(&id, &request).await?
+    {
         let (content_type, body) = match format {
             Format::Csv => (
                 "text/csv; charset=utf-8",
@@ -575,6 +586,10 @@ async fn run_trace(
             .into_response());
     }
     let data = service.trace(&id, request).await?;
+    if let Some(binary) = binary {
+        let bytes = export::encode(&export::trace_batch(&data)?, binary)?;
+        return Ok(super::export::binary_response(bytes, binary, &id));
+    }
     Ok(match format {
         Format::Csv => text_response("text/csv; charset=utf-8", trace_csv(&data)),
         _ => Json(TraceJson::from(data)).into_response(),
@@ -667,8 +682,8 @@ async fn get_experiment(
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 struct TableQuery {
-    /// json (default) | csv | md
-    #[param(pattern = "^(json|csv|md|markdown)$")]
+    /// json (default) | csv | md | arrow (Arrow IPC stream) | parquet
+    #[param(pattern = "^(json|csv|md|markdown|arrow|parquet)$")]
     format: Option<String>,
     /// si (default) | paper
     #[param(pattern = "^(si|paper)$")]
@@ -687,8 +702,8 @@ struct CompareQuery {
     paired: Option<bool>,
     /// Comma-separated column labels, e.g. `PID,MPC` (with `paired`).
     columns: Option<String>,
-    /// json (default) | csv | md
-    #[param(pattern = "^(json|csv|md|markdown)$")]
+    /// json (default) | csv | md | arrow (Arrow IPC stream) | parquet
+    #[param(pattern = "^(json|csv|md|markdown|arrow|parquet)$")]
     format: Option<String>,
     /// si (default) | paper
     #[param(pattern = "^(si|paper)$")]
@@ -728,8 +743,40 @@ struct TableJson {
     rows: Vec<TableRowJson>,
 }
 
-fn table_response(comparison: Comparison, format: Format) -> Response {
-    match format {
+/// A table route's format: json, csv, md, or an export (`arrow`, `parquet`).
+fn table_format(text: Option<&str>) -> Result<TableFormat, ServiceError> {
+    if let Some(binary) = super::export::binary_format(text) {
+        return Ok(TableFormat::Binary(binary));
+    }
+    parse_format(text, &[Format::Json, Format::Csv, Format::Markdown])
+        .map(TableFormat::Text)
+        .map_err(with_binary_formats)
+}
+
+enum TableFormat {
+    Text(Format),
+    Binary(ExportFormat),
+}
+
+/// The rule of a bad `format`, with the export formats every such route also takes.
+fn with_binary_formats(error: ServiceError) -> ServiceError {
+    match error {
+        ServiceError::Invalid { field, rule } if field == "format" => {
+            ServiceError::invalid(field, format!("{rule}, arrow, parquet"))
+        }
+        error => error,
+    }
+}
+
+fn table_response(comparison: Comparison, format: TableFormat) -> ApiResult<Response> {
+    let format = match format {
+        TableFormat::Binary(binary) => {
+            let bytes = export::encode(&export::table_batch(&comparison)?, binary)?;
+            return Ok(super::export::binary_response(bytes, binary, "table"));
+        }
+        TableFormat::Text(format) => format,
+    };
+    Ok(match format {
         Format::Csv => text_response("text/csv; charset=utf-8", comparison.table.to_csv()),
         Format::Markdown => text_response("text/markdown; charset=utf-8", comparison.markdown()),
         Format::Json => Json(TableJson {
@@ -761,23 +808,20 @@ fn table_response(comparison: Comparison, format: Format) -> Response {
                 .collect(),
         })
         .into_response(),
-    }
+    })
 }
 
 /// Table 1 for an experiment.
 #[utoipa::path(
     get, path = "/v1/experiments/{id}/table", params(("id" = String, Path), TableQuery),
-    responses((status = 200, description = "The table (format=json), or CSV or Markdown", content((TableJson = "application/json"), (String = "text/csv"), (String = "text/markdown"))), (status = 404, body = Problem, content_type = "application/problem+json"), (status = 422, body = Problem, content_type = "application/problem+json"))
+    responses((status = 200, description = "The table (format=json), or CSV or Markdown", content((TableJson = "application/json"), (String = "text/csv"), (String = "text/markdown"), (super::export::BinaryExport = "application/vnd.apache.arrow.stream"), (super::export::BinaryExport = "application/vnd.apache.parquet"))), (status = 404, body = Problem, content_type = "application/problem+json"), (status = 422, body = Problem, content_type = "application/problem+json"))
 )]
 async fn experiment_table(
     State(service): State<Service>,
     ApiPath(id): ApiPath<String>,
     Params(query): Params<TableQuery>,
 ) -> ApiResult<Response> {
-    let format = parse_format(
-        query.format.as_deref(),
-        &[Format::Json, Format::Csv, Format::Markdown],
-    )?;
+    let format = table_format(query.format.as_deref())?;
     let comparison = service
         .comparison(ComparisonRequest {
             experiment_id: Some(id),
@@ -785,22 +829,19 @@ async fn experiment_table(
             ..Default::default()
         })
         .await?;
-    Ok(table_response(comparison, format))
+    table_response(comparison, format)
 }
 
 /// Table 1 for any runs.
 #[utoipa::path(
     get, path = "/v1/compare", params(CompareQuery),
-    responses((status = 200, description = "The table (format=json), or CSV or Markdown", content((TableJson = "application/json"), (String = "text/csv"), (String = "text/markdown"))), (status = 404, description = "No experiment has that id (with experiment=)", body = Problem, content_type = "application/problem+json"), (status = 422, body = Problem, content_type = "application/problem+json"))
+    responses((status = 200, description = "The table (format=json), or CSV or Markdown", content((TableJson = "application/json"), (String = "text/csv"), (String = "text/markdown"), (super::export::BinaryExport = "application/vnd.apache.arrow.stream"), (super::export::BinaryExport = "application/vnd.apache.parquet"))), (status = 404, description = "No experiment has that id (with experiment=)", body = Problem, content_type = "application/problem+json"), (status = 422, body = Problem, content_type = "application/problem+json"))
 )]
 async fn compare(
     State(service): State<Service>,
     Params(query): Params<CompareQuery>,
 ) -> ApiResult<Response> {
-    let format = parse_format(
-        query.format.as_deref(),
-        &[Format::Json, Format::Csv, Format::Markdown],
-    )?;
+    let format = table_format(query.format.as_deref())?;
     let comparison = service
         .comparison(ComparisonRequest {
             experiment_id: query.experiment,
@@ -810,7 +851,7 @@ async fn compare(
             columns: comma_list(query.columns.as_deref()),
         })
         .await?;
-    Ok(table_response(comparison, format))
+    table_response(comparison, format)
 }
 
 /// Liveness: the process answers.

@@ -239,6 +239,7 @@ impl Service {
         if !request.columns.is_empty() {
             return Err(ServiceError::invalid("columns", "only with paired=true"));
         }
+        let scope = experiment_id.clone();
         let runs: Vec<RunRecord> = match (experiment_id, request.run_ids.is_empty()) {
             (Some(_), false) => {
                 return Err(ServiceError::invalid(
@@ -283,20 +284,7 @@ impl Service {
             .filter(|run| !run.status.is_terminal())
             .map(|run| run.id.clone())
             .collect();
-        let mut metrics = Vec::with_capacity(columns.len());
-        for (id, _) in &columns {
-            let rows = self.inner.store.metrics(id).await?;
-            let mut m = Metrics::default();
-            for row in rows {
-                if row.paper {
-                    &mut m.paper_units
-                } else {
-                    &mut m.values
-                }
-                .insert(row.name, row.value.unwrap_or(f64::NAN));
-            }
-            metrics.push(m);
-        }
+        let metrics = self.stored_metrics(scope.as_deref(), &columns).await?;
         let labelled: Vec<(String, &Metrics)> = columns
             .iter()
             .zip(&metrics)
@@ -310,5 +298,40 @@ impl Service {
             table,
             samples_per_column: None,
         })
+    }
+
+    /// The stored metrics of each column's run: an experiment's in one query (a table over
+    /// 10 000 runs would otherwise make 10 000 round trips), any runs one by one.
+    async fn stored_metrics(
+        &self,
+        experiment_id: Option<&str>,
+        columns: &[(String, String)],
+    ) -> Result<Vec<Metrics>, ServiceError> {
+        let mut by_run: std::collections::HashMap<String, Vec<crate::store::MetricRow>> =
+            match experiment_id {
+                Some(id) => self.inner.store.metrics_of_experiment(id).await?,
+                None => {
+                    let mut by_run = std::collections::HashMap::new();
+                    for (id, _) in columns {
+                        by_run.insert(id.clone(), self.inner.store.metrics(id).await?);
+                    }
+                    by_run
+                }
+            };
+        Ok(columns
+            .iter()
+            .map(|(id, _)| {
+                let mut m = Metrics::default();
+                for row in by_run.remove(id).unwrap_or_default() {
+                    if row.paper {
+                        &mut m.paper_units
+                    } else {
+                        &mut m.values
+                    }
+                    .insert(row.name, row.value.unwrap_or(f64::NAN));
+                }
+                m
+            })
+            .collect())
     }
 }

@@ -1,0 +1,111 @@
+//! Queries at scale: the synthetic fixture lists as its spec says, and every list filter's query
+//! plan searches an index (no full scan of `runs`).
+
+use rovlab_server::fixtures::{FixtureSpec, insert_fixture};
+use rovlab_server::store::{RunFilter, RunStatus, Store};
+
+fn filters(experiment: &str, tag: &str) -> Vec<(&'static str, RunFilter)> {
+    vec![
+        (
+            "status",
+            RunFilter {
+                status: Some(RunStatus::Failed),
+                ..Default::default()
+            },
+        ),
+        (
+            "controller",
+            RunFilter {
+                controller_key: Some("mpc".into()),
+                ..Default::default()
+            },
+        ),
+        (
+            "tag",
+            RunFilter {
+                tag: Some(tag.into()),
+                ..Default::default()
+            },
+        ),
+        (
+            "experiment",
+            RunFilter {
+                experiment_id: Some(experiment.into()),
+                ..Default::default()
+            },
+        ),
+        (
+            "status and controller",
+            RunFilter {
+                status: Some(RunStatus::Done),
+                controller_key: Some("pid".into()),
+                ..Default::default()
+            },
+        ),
+    ]
+}
+
+#[tokio::test]
+async fn every_list_filter_searches_an_index() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(&dir.path().join("plans.db"), 2).await.unwrap();
+    let fixture = insert_fixture(
+        &store,
+        &FixtureSpec {
+            runs: 3_000,
+            large_experiment_runs: 1_000,
+            small_experiment_runs: 5,
+        },
+    )
+    .await
+    .unwrap();
+    for (name, filter) in filters(&fixture.large_experiment_id, &fixture.rare_tag) {
+        let plan = store.list_runs_plan(&filter).await.unwrap();
+        let text = plan.join("; ");
+        assert!(
+            !plan.iter().any(|step| step.starts_with("SCAN runs")),
+            "{name}: a full scan of runs: {text}"
+        );
+        assert!(
+            plan.iter().any(|step| step.contains("USING INDEX")
+                || step.contains("USING COVERING INDEX")
+                || step.contains("USING PRIMARY KEY")),
+            "{name}: no index: {text}"
+        );
+    }
+
+    // The fixture is what its spec says.
+    let count = |filter: RunFilter| {
+        let store = store.clone();
+        async move { store.list_runs(&filter, None, 500).await.unwrap().len() }
+    };
+    let large = count(RunFilter {
+        experiment_id: Some(fixture.large_experiment_id.clone()),
+        ..Default::default()
+    })
+    .await;
+    assert_eq!(large, 500, "a full page of the large experiment");
+    let rare = count(RunFilter {
+        tag: Some(fixture.rare_tag.clone()),
+        ..Default::default()
+    })
+    .await;
+    assert_eq!(rare, 3, "one run in 1000 is tagged rare");
+    let failed = store
+        .list_runs(
+            &RunFilter {
+                status: Some(RunStatus::Failed),
+                ..Default::default()
+            },
+            None,
+            500,
+        )
+        .await
+        .unwrap();
+    assert!(!failed.is_empty() && failed.iter().all(|run| run.status == RunStatus::Failed));
+    assert!(
+        failed.windows(2).all(|w| w[0].seq > w[1].seq),
+        "newest first"
+    );
+    store.close().await;
+}
