@@ -665,16 +665,19 @@ impl Store {
             .collect()
     }
 
-    /// The metrics of every run of an experiment, by run id, in one query.
+    /// The metrics of every run of an experiment, by run id, in one query: SI values, and the
+    /// paper-unit ones too with `with_paper`.
     pub async fn metrics_of_experiment(
         &self,
         experiment_id: &str,
+        with_paper: bool,
     ) -> DbResult<std::collections::HashMap<String, Vec<MetricRow>>> {
         let rows = sqlx::query(
             "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
-             WHERE r.experiment_id = ? ORDER BY m.run_id, m.units, m.name",
+             WHERE r.experiment_id = ? AND (m.units = 'si' OR ?)",
         )
         .bind(experiment_id)
+        .bind(with_paper)
         .fetch_all(&self.reader)
         .await?;
         let mut by_run: std::collections::HashMap<String, Vec<MetricRow>> =
@@ -800,9 +803,22 @@ fn list_runs_query(
     before_seq: Option<i64>,
     limit: u32,
 ) -> QueryBuilder<Sqlite> {
+    // A tag filter walks the tag's run_tags entries newest first (its primary key is (tag,
+    // run_seq)) and stops at a page: `seq IN (SELECT ...)` would first collect every run with the
+    // tag, which for a tag most runs carry is the whole table.
+    let (from, seq) = match &filter.tag {
+        Some(_) => (
+            "run_tags JOIN runs ON runs.seq = run_tags.run_seq",
+            "run_tags.run_seq",
+        ),
+        None => ("runs", "seq"),
+    };
     let mut query: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
-        "{prefix}SELECT {RUN_SUMMARY_COLUMNS} FROM runs WHERE 1 = 1"
+        "{prefix}SELECT {RUN_SUMMARY_COLUMNS} FROM {from} WHERE 1 = 1"
     ));
+    if let Some(tag) = &filter.tag {
+        query.push(" AND run_tags.tag = ").push_bind(tag.clone());
+    }
     if let Some(status) = filter.status {
         query.push(" AND status = ").push_bind(status.as_str());
     }
@@ -814,17 +830,11 @@ fn list_runs_query(
             .push(" AND experiment_id = ")
             .push_bind(experiment.clone());
     }
-    if let Some(tag) = &filter.tag {
-        query
-            .push(" AND seq IN (SELECT run_seq FROM run_tags WHERE tag = ")
-            .push_bind(tag.clone())
-            .push(")");
-    }
     if let Some(before) = before_seq {
-        query.push(" AND seq < ").push_bind(before);
+        query.push(format!(" AND {seq} < ")).push_bind(before);
     }
     query
-        .push(" ORDER BY seq DESC LIMIT ")
+        .push(format!(" ORDER BY {seq} DESC LIMIT "))
         .push_bind(i64::from(limit));
     query
 }

@@ -162,10 +162,13 @@ class Client:
         base: Union[None, str, Mapping[str, Any]] = None,
         runs: Union[None, str, Sequence[Any]] = None,
         sweep: Union[None, str, Mapping[str, Any]] = None,
+        monte_carlo: Union[None, str, Mapping[str, Any]] = None,
         name: str = "",
         tags: Sequence[str] = (),
+        idempotency_key: str = "",
     ) -> Submitted:
-        """Queues a batch: a preset suite, or a base with per-run `runs` patches or a `sweep`."""
+        """Queues a batch: a preset suite, or a base with per-run `runs` patches or a `sweep`;
+        `monte_carlo` ({"runs": N, "seed": S, "vary": [...]}) makes N samples of every column."""
         request = pb.SubmitExperimentRequest(
             preset=preset,
             controller=controller,
@@ -173,8 +176,10 @@ class Client:
             base_scenario_json=_json_text(base),
             runs_json=_json_text(runs),
             sweep_json=_json_text(sweep),
+            monte_carlo_json=_json_text(monte_carlo),
             name=name,
             tags=list(tags),
+            idempotency_key=idempotency_key,
         )
         submitted = self._unary("SubmitExperiment", request)
         return Submitted(id=submitted.id, run_ids=list(submitted.run_ids))
@@ -240,18 +245,23 @@ class Client:
 
     def table(self, experiment_id: str, units: str = "si") -> pd.DataFrame:
         """Table 1 of an experiment: one row per metric (indexed by metric key, with its `label`),
-        one column per run headed by its column label; NaN where a run has no such metric."""
+        one column per run headed by its column label; NaN where a run has no such metric.
+        A Monte Carlo experiment's rows are indexed by (metric, stat), one column per column of
+        samples. `attrs` holds `status` (complete/incomplete), `units` and `run_ids`."""
         data = self._unary(
             "ExportComparison", pb.GetComparisonRequest(experiment_id=experiment_id, units=units)
         )
         table = _read_arrow(data.arrow_ipc)
-        frame = table.to_pandas().set_index("metric")
+        index = ["metric", "stat"] if "stat" in table.schema.names else "metric"
+        frame = table.to_pandas().set_index(index)
+        meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
         labels = {
             field.name: (field.metadata or {}).get(b"label", field.name.encode()).decode()
             for field in table.schema
         }
-        frame.attrs["run_ids"] = [c for c in frame.columns if c != "label"]
-        frame.attrs["units"] = units
+        frame.attrs["run_ids"] = json.loads(meta.get("run_ids", "[]"))
+        frame.attrs["status"] = meta.get("status")
+        frame.attrs["units"] = meta.get("units", units)
         return frame.rename(columns=labels)
 
     def trace(
@@ -279,7 +289,8 @@ class Client:
         self, experiment_id: str, names: Optional[Sequence[str]] = None, units: str = "si"
     ) -> pd.DataFrame:
         """The metrics of every run of an experiment, one row per run (indexed by run id) with its
-        label, controller, status, tags, seed and label parameters when present."""
+        label, controller, status, tags, `seed` (uint64) and parameters when present: a sweep
+        point's and a Monte Carlo sample's drawn values, one column per JSON pointer."""
         request = pb.GetMetricColumnsRequest(experiment_id=experiment_id, names=list(names or []), units=units)
         table = _read_arrow(self._unary("ExportMetricColumns", request).arrow_ipc)
         return table.to_pandas().set_index("id")

@@ -89,7 +89,7 @@ pub struct MetricRowJson {
     status: RunStatus,
     tags: Vec<String>,
     /// The scenario's seed; null when it has none.
-    seed: Option<i64>,
+    seed: Option<u64>,
     /// The numeric `name=value` words of the label (sweep points, drawn parameters).
     parameters: BTreeMap<String, f64>,
     /// The named metrics; null where the run has none (not ended, or not finite).
@@ -120,9 +120,7 @@ impl From<MetricColumns> for MetricColumnsJson {
                 .rows
                 .into_iter()
                 .map(|row| MetricRowJson {
-                    parameters: crate::service::metric_columns::label_parameters(&row.label)
-                        .into_iter()
-                        .collect(),
+                    parameters: row.parameters().into_iter().collect(),
                     metrics: names.iter().cloned().zip(row.values).collect(),
                     id: row.id,
                     label: row.label,

@@ -36,9 +36,7 @@ fn columns_pb(columns: MetricColumns) -> pb::MetricColumns {
             .rows
             .into_iter()
             .map(|row| pb::MetricRunRow {
-                parameters: crate::service::metric_columns::label_parameters(&row.label)
-                    .into_iter()
-                    .collect(),
+                parameters: row.parameters().into_iter().collect(),
                 status: super::grpc::status_pb(row.status),
                 values: row
                     .values

@@ -284,7 +284,9 @@ impl Service {
             .filter(|run| !run.status.is_terminal())
             .map(|run| run.id.clone())
             .collect();
-        let metrics = self.stored_metrics(scope.as_deref(), &columns).await?;
+        let metrics = self
+            .stored_metrics(scope.as_deref(), &columns, units)
+            .await?;
         let labelled: Vec<(String, &Metrics)> = columns
             .iter()
             .zip(&metrics)
@@ -306,10 +308,16 @@ impl Service {
         &self,
         experiment_id: Option<&str>,
         columns: &[(String, String)],
+        units: Units,
     ) -> Result<Vec<Metrics>, ServiceError> {
         let mut by_run: std::collections::HashMap<String, Vec<crate::store::MetricRow>> =
             match experiment_id {
-                Some(id) => self.inner.store.metrics_of_experiment(id).await?,
+                Some(id) => {
+                    self.inner
+                        .store
+                        .metrics_of_experiment(id, units == Units::Paper)
+                        .await?
+                }
                 None => {
                     let mut by_run = std::collections::HashMap::new();
                     for (id, _) in columns {

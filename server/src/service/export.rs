@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use arrow_array::builder::{ListBuilder, StringBuilder};
-use arrow_array::{Array, ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_array::{Array, ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
 use arrow_schema::{DataType, Field, Schema};
 
 use super::ServiceError;
@@ -70,27 +70,39 @@ pub fn trace_batch(data: &TraceData) -> Result<RecordBatch, ServiceError> {
     RecordBatch::try_new(schema, columns).map_err(arrow_error)
 }
 
-/// A comparison table: `metric` and `label` columns, then one nullable Float64 column per run
-/// named by its run id (column labels may repeat), its column label in the field's metadata
-/// under `label`.
+/// A comparison table: `metric` (and `stat` in a Monte Carlo table) and `label` columns, then
+/// one nullable Float64 column per table column, its heading in the field's metadata under
+/// `label`. A table of single runs names its columns by run id (headings may repeat across
+/// experiments); a Monte Carlo table, whose columns are each many runs, by heading. The schema's
+/// metadata holds `units`, `status`, `run_ids` and `unfinished_run_ids` (JSON lists) and
+/// `samples_per_column` (Monte Carlo).
 pub fn table_batch(comparison: &Comparison) -> Result<RecordBatch, ServiceError> {
     let table = &comparison.table;
-    let mut fields = vec![
-        Field::new("metric", DataType::Utf8, false),
-        Field::new("label", DataType::Utf8, false),
-    ];
-    let mut columns: Vec<ArrayRef> = vec![
-        Arc::new(StringArray::from_iter_values(
-            table.rows.iter().map(|row| row.metric.as_str()),
-        )),
-        Arc::new(StringArray::from_iter_values(
-            table.rows.iter().map(|row| row.label.as_str()),
-        )),
-    ];
-    for (i, (run_id, label)) in comparison.run_ids.iter().zip(&table.columns).enumerate() {
+    let by_run =
+        comparison.samples_per_column.is_none() && comparison.run_ids.len() == table.columns.len();
+    let mut fields = vec![Field::new("metric", DataType::Utf8, false)];
+    let mut columns: Vec<ArrayRef> = vec![Arc::new(StringArray::from_iter_values(
+        table.rows.iter().map(|row| row.metric.as_str()),
+    ))];
+    if table.rows.iter().any(|row| row.stat.is_some()) {
+        fields.push(Field::new("stat", DataType::Utf8, true));
+        columns.push(Arc::new(StringArray::from_iter(
+            table.rows.iter().map(|row| row.stat.as_deref()),
+        )));
+    }
+    fields.push(Field::new("label", DataType::Utf8, false));
+    columns.push(Arc::new(StringArray::from_iter_values(
+        table.rows.iter().map(|row| row.label.as_str()),
+    )));
+    for (i, heading) in table.columns.iter().enumerate() {
+        let name = if by_run {
+            &comparison.run_ids[i]
+        } else {
+            heading
+        };
         fields.push(
-            Field::new(run_id, DataType::Float64, true)
-                .with_metadata(HashMap::from([("label".to_string(), label.clone())])),
+            Field::new(name, DataType::Float64, true)
+                .with_metadata(HashMap::from([("label".to_string(), heading.clone())])),
         );
         let values: Float64Array = table
             .rows
@@ -99,10 +111,22 @@ pub fn table_batch(comparison: &Comparison) -> Result<RecordBatch, ServiceError>
             .collect();
         columns.push(Arc::new(values));
     }
-    let metadata = HashMap::from([(
-        "units".to_string(),
-        units_name(comparison.units).to_string(),
-    )]);
+    let json_list = |ids: &[String]| serde_json::to_string(ids).unwrap_or_default();
+    let mut metadata = HashMap::from([
+        (
+            "units".to_string(),
+            units_name(comparison.units).to_string(),
+        ),
+        ("status".to_string(), comparison.status().to_string()),
+        ("run_ids".to_string(), json_list(&comparison.run_ids)),
+        (
+            "unfinished_run_ids".to_string(),
+            json_list(&comparison.unfinished_run_ids),
+        ),
+    ]);
+    if let Some(samples) = comparison.samples_per_column {
+        metadata.insert("samples_per_column".to_string(), samples.to_string());
+    }
     let schema = Arc::new(Schema::new_with_metadata(fields, metadata));
     RecordBatch::try_new(schema, columns).map_err(arrow_error)
 }
@@ -138,8 +162,8 @@ pub fn metrics_batch(columns: &MetricColumns) -> Result<RecordBatch, ServiceErro
     fields.push(Field::new("tags", tags.data_type().clone(), false));
     arrays.push(Arc::new(tags));
     if columns.has_seed() {
-        fields.push(Field::new("seed", DataType::Int64, true));
-        arrays.push(Arc::new(Int64Array::from(
+        fields.push(Field::new("seed", DataType::UInt64, true));
+        arrays.push(Arc::new(UInt64Array::from(
             rows.iter().map(|row| row.seed).collect::<Vec<_>>(),
         )));
     }
@@ -221,13 +245,14 @@ mod tests {
 
     #[test]
     fn metric_columns_carry_seed_and_label_parameters_when_present() {
-        let row = |id: &str, label: &str, seed: Option<i64>, value: Option<f64>| MetricRunRow {
+        let row = |id: &str, label: &str, seed: Option<u64>, value: Option<f64>| MetricRunRow {
             id: id.into(),
             label: label.into(),
             controller: "PID".into(),
             status: RunStatus::Done,
             tags: vec!["mc".into()],
             seed,
+            drawn: Vec::new(),
             values: vec![value],
         };
         let columns = MetricColumns {

@@ -32,7 +32,9 @@ pub struct MetricRunRow {
     pub status: RunStatus,
     pub tags: Vec<String>,
     /// The scenario's `seed`, when it has one (Monte Carlo samples).
-    pub seed: Option<i64>,
+    pub seed: Option<u64>,
+    /// A Monte Carlo sample's drawn parameters: `(JSON pointer, value)` per `vary` path.
+    pub drawn: Vec<(String, f64)>,
     /// One per requested name; `None` where the run has no such metric or it is not finite.
     pub values: Vec<Option<f64>>,
 }
@@ -67,15 +69,88 @@ pub fn label_parameters(label: &str) -> Vec<(String, f64)> {
         .collect()
 }
 
-impl MetricColumns {
-    /// The parameter columns the runs' labels name, in first-seen order; a run whose label does
-    /// not name one has `None` there.
-    pub fn parameter_columns(&self) -> Vec<(String, Vec<Option<f64>>)> {
-        let parsed: Vec<Vec<(String, f64)>> = self
-            .rows
+impl MetricRunRow {
+    /// The run's parameters: those its label names (a sweep point), then its drawn ones.
+    pub fn parameters(&self) -> Vec<(String, f64)> {
+        let mut parameters = label_parameters(&self.label);
+        parameters.extend(self.drawn.iter().cloned());
+        parameters
+    }
+}
+
+/// Where a run's scenario values are: its replacements of the batch's base, or the whole JSON.
+struct RunScenario<'a> {
+    patch: Option<String>,
+    /// `scenario_json -> '$.seed'` of a run stored whole.
+    whole_seed: Option<String>,
+    whole: Option<String>,
+    base: Option<&'a serde_json::Value>,
+}
+
+impl RunScenario<'_> {
+    fn replacements(&self) -> Option<Vec<crate::scenario_patch::Replacement>> {
+        serde_json::from_str(self.patch.as_deref()?).ok()
+    }
+
+    fn seed(&self) -> Option<u64> {
+        match self.replacements() {
+            Some(patch) => value_at(&patch, self.base, "/seed")?.as_u64(),
+            None => self.whole_seed.as_deref()?.parse().ok(),
+        }
+    }
+
+    /// The number at each pointer (skipped where there is none).
+    fn numbers_at(&self, pointers: &[String]) -> Vec<(String, f64)> {
+        if pointers.is_empty() {
+            return Vec::new();
+        }
+        let patch = self.replacements();
+        let whole: Option<serde_json::Value> = match &patch {
+            Some(_) => None,
+            None => self
+                .whole
+                .as_deref()
+                .and_then(|w| serde_json::from_str(w).ok()),
+        };
+        pointers
             .iter()
-            .map(|row| label_parameters(&row.label))
-            .collect();
+            .filter_map(|pointer| {
+                let value = match &patch {
+                    Some(patch) => value_at(patch, self.base, pointer)?,
+                    None => whole.as_ref()?.pointer(pointer)?,
+                };
+                Some((pointer.clone(), value.as_f64()?))
+            })
+            .collect()
+    }
+}
+
+/// The value at `pointer` of the base with `patch` applied, without applying it: the
+/// replacement at the pointer or at a parent of it, else the base's value.
+fn value_at<'a>(
+    patch: &'a [crate::scenario_patch::Replacement],
+    base: Option<&'a serde_json::Value>,
+    pointer: &str,
+) -> Option<&'a serde_json::Value> {
+    for (at, value) in patch.iter().rev() {
+        if at == pointer {
+            return Some(value);
+        }
+        if let Some(rest) = pointer.strip_prefix(at.as_str())
+            && rest.starts_with('/')
+        {
+            return value.pointer(rest);
+        }
+    }
+    base?.pointer(pointer)
+}
+
+impl MetricColumns {
+    /// The parameter columns of the runs (label parameters, then drawn ones), in first-seen
+    /// order; a run without one has `None` there.
+    pub fn parameter_columns(&self) -> Vec<(String, Vec<Option<f64>>)> {
+        let parsed: Vec<Vec<(String, f64)>> =
+            self.rows.iter().map(MetricRunRow::parameters).collect();
         let mut names: Vec<String> = Vec::new();
         for (name, _) in parsed.iter().flatten() {
             if !names.contains(name) {
@@ -150,22 +225,29 @@ impl Service {
         };
         let names = validate_names(&request.names)?;
         self.experiment_record(&request.experiment_id).await?;
-        // A run of a batch is stored as replacements of the batch's base scenario: its seed is
-        // its own replacement of `/seed`, or the base's seed (read once, not once per run).
-        let base_seed: Option<i64> = sqlx::query_scalar(
-            "SELECT json_extract(base_scenario_json, '$.seed') FROM experiments WHERE id = ?",
-        )
-        .bind(&request.experiment_id)
-        .fetch_optional(self.inner.store.reader())
-        .await?
-        .flatten();
+        // A Monte Carlo experiment's drawn parameters are the values at its `vary` paths.
+        let drawn_paths: Vec<String> = self
+            .monte_carlo_spec(&request.experiment_id)
+            .await?
+            .map(|spec| spec.vary.into_iter().map(|v| v.path).collect())
+            .unwrap_or_default();
+        let base: Option<String> =
+            sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = ?")
+                .bind(&request.experiment_id)
+                .fetch_optional(self.inner.store.reader())
+                .await?
+                .flatten();
+        let base: Option<serde_json::Value> = base.and_then(|b| serde_json::from_str(&b).ok());
+        // A run of a batch is stored as replacements of the batch's base scenario (small: parsed
+        // here); a run stored whole is read whole only when drawn parameters are asked of it,
+        // else SQLite picks out its seed (as JSON text, so a u64 seed keeps every digit).
         let runs = sqlx::query(
-            "SELECT id, label, controller, status, tags_json, COALESCE(\
-               (SELECT json_extract(p.value, '$[1]') FROM json_each(scenario_patch_json) p \
-                WHERE json_extract(p.value, '$[0]') = '/seed'), \
-               CASE WHEN scenario_json <> '' THEN json_extract(scenario_json, '$.seed') END) AS seed \
+            "SELECT id, label, controller, status, tags_json, scenario_patch_json, \
+               CASE WHEN scenario_patch_json IS NULL THEN scenario_json -> '$.seed' END AS whole_seed, \
+               CASE WHEN scenario_patch_json IS NULL AND ? THEN scenario_json END AS whole_scenario \
              FROM runs WHERE experiment_id = ? ORDER BY position, seq",
         )
+        .bind(!drawn_paths.is_empty())
         .bind(&request.experiment_id)
         .fetch_all(self.inner.store.reader())
         .await?;
@@ -173,6 +255,12 @@ impl Service {
         for run in &runs {
             let status: String = run.try_get("status")?;
             let tags: String = run.try_get("tags_json")?;
+            let scenario = RunScenario {
+                patch: run.try_get("scenario_patch_json")?,
+                whole_seed: run.try_get("whole_seed")?,
+                whole: run.try_get("whole_scenario")?,
+                base: base.as_ref(),
+            };
             rows.push(MetricRunRow {
                 id: run.try_get("id")?,
                 label: run.try_get("label")?,
@@ -181,10 +269,8 @@ impl Service {
                     ServiceError::Internal(format!("a run has the status {status:?}"))
                 })?,
                 tags: serde_json::from_str(&tags).unwrap_or_default(),
-                seed: run
-                    .try_get::<Option<i64>, _>("seed")
-                    .unwrap_or(None)
-                    .or(base_seed),
+                seed: scenario.seed(),
+                drawn: scenario.numbers_at(&drawn_paths),
                 values: vec![None; names.len()],
             });
         }

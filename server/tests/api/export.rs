@@ -336,3 +336,134 @@ async fn grpc_gives_metric_columns_and_arrow_bytes() {
     assert_invalid_argument(bad, "names");
     app.stop().await;
 }
+
+/// A Monte Carlo experiment (issue 13): three PID samples of the noisy preset (so each has its
+/// own seed) with the ROV's mass drawn, waited for.
+async fn monte_carlo(app: &TestApp) -> (String, Vec<String>) {
+    let response = app
+        .post_json(
+            "/v1/experiments",
+            &json!({
+                "preset": "paper-noise",
+                "controller": "pid",
+                "runs": [{"label": "PID", "overrides": {"simulation": {"duration_s": 40.0}}}],
+                "monte_carlo": {
+                    "runs": 3,
+                    "seed": 11,
+                    "vary": [{"path": "/vehicle/mass_kg", "distribution": "uniform",
+                              "low": 97.5, "high": 99.5}]
+                }
+            }),
+        )
+        .await;
+    assert_eq!(response.status(), 202);
+    let body: Value = response.json().await.unwrap();
+    let ids: Vec<String> = body["run_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|id| id.as_str().unwrap().to_string())
+        .collect();
+    for id in &ids {
+        app.wait_until_ended(id).await;
+    }
+    (body["id"].as_str().unwrap().to_string(), ids)
+}
+
+#[tokio::test]
+async fn a_monte_carlo_experiment_exports_its_seeds_draws_and_statistics() {
+    let app = spawn_app().await;
+    let (experiment, ids) = monte_carlo(&app).await;
+    // Each row's seed and drawn mass are its scenario's.
+    let mut seeds = Vec::new();
+    let mut masses = Vec::new();
+    for id in &ids {
+        let run = app.get_json(&format!("/v1/runs/{id}")).await;
+        seeds.push(run["scenario"]["seed"].as_u64().expect("a seed"));
+        masses.push(run["scenario"]["vehicle"]["mass_kg"].as_f64().unwrap());
+    }
+    assert!(masses.windows(2).all(|w| w[0] != w[1]), "{masses:?}");
+    let path = format!("/v1/experiments/{experiment}/metrics?names=rmse_z");
+    let json = app.get_json(&path).await;
+    let rows = json["rows"].as_array().unwrap();
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(row["id"], ids[i].as_str());
+        assert_eq!(row["seed"].as_u64(), Some(seeds[i]));
+        assert_eq!(row["parameters"], json!({"/vehicle/mass_kg": masses[i]}));
+    }
+    let csv = app
+        .get(&format!("{path}&format=csv"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    let columns = csv_columns(&csv);
+    let headers: Vec<&str> = columns.iter().map(|(h, _)| h.as_str()).collect();
+    assert_eq!(
+        headers,
+        [
+            "id",
+            "label",
+            "controller",
+            "status",
+            "tags",
+            "seed",
+            "/vehicle/mass_kg",
+            "rmse_z"
+        ]
+    );
+    let parquet = read_parquet(
+        bytes(
+            &app,
+            &format!("/v1/experiments/{experiment}/metrics?format=parquet"),
+            "application/vnd.apache.parquet",
+        )
+        .await,
+    );
+    assert_eq!(parquet.num_rows(), ids.len());
+    let seed = parquet
+        .column_by_name("seed")
+        .unwrap()
+        .as_any()
+        .downcast_ref::<arrow_array::UInt64Array>()
+        .unwrap();
+    assert_eq!(seed.values().to_vec(), seeds);
+    assert_eq!(
+        floats(&parquet, "/vehicle/mass_kg"),
+        masses.iter().map(|m| Some(m.to_bits())).collect::<Vec<_>>()
+    );
+    assert_eq!(floats(&parquet, "rmse_z"), csv_floats(&columns[7].1));
+
+    // The statistics table: rows by metric and stat, one column of samples.
+    let table = app
+        .get_json(&format!("/v1/experiments/{experiment}/table"))
+        .await;
+    let batch = read_arrow(
+        &bytes(
+            &app,
+            &format!("/v1/experiments/{experiment}/table?format=arrow"),
+            "application/vnd.apache.arrow.stream",
+        )
+        .await,
+    );
+    let metadata = batch.schema().metadata().clone();
+    assert_eq!(metadata["samples_per_column"], "3");
+    assert_eq!(metadata["status"], "complete");
+    assert_eq!(
+        serde_json::from_str::<Vec<String>>(&metadata["run_ids"]).unwrap(),
+        ids
+    );
+    let rows = table["rows"].as_array().unwrap();
+    assert_eq!(batch.num_rows(), rows.len());
+    let stats: Vec<String> = rows
+        .iter()
+        .map(|r| r["stat"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(strings(&batch, "stat"), stats);
+    let expected: Vec<Option<u64>> = rows
+        .iter()
+        .map(|r| r["values"][0].as_f64().map(f64::to_bits))
+        .collect();
+    assert_eq!(floats(&batch, "PID"), expected);
+    app.stop().await;
+}
