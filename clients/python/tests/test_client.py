@@ -260,3 +260,64 @@ def test_table_exports_equal_json_and_csv(base_url, paper):
         expected = [row["values"][i] for row in rows]
         assert bits(column(arrow, run_id)) == bits(expected) == bits(frame[run_id]), run_id
         assert bits(csv[PAPER_COLUMNS[i]]) == bits(expected), run_id
+
+
+# A Monte Carlo experiment (issue 13): one Parquet file, one row per sample, with its seed and draws
+
+MASS = "/vehicle/mass_kg"
+
+
+@pytest.fixture(scope="session")
+def monte_carlo(client):
+    """Four samples of the noisy PID run (each its own u64 seed) with the ROV's mass drawn."""
+    submitted = client.submit_experiment(
+        preset="paper-noise",
+        controller="pid",
+        runs=[{"label": "PID", "overrides": {"simulation": {"duration_s": 40.0}}}],
+        monte_carlo={
+            "runs": 4,
+            "seed": 5,
+            "vary": [{"path": MASS, "distribution": "uniform", "low": 97.5, "high": 99.5}],
+        },
+        name="python monte carlo",
+    )
+    client.wait_experiment(submitted.id, timeout=300)
+    return submitted
+
+
+def test_monte_carlo_metrics_carry_seed_and_draws_bit_for_bit(client, base_url, monte_carlo):
+    scenarios = [client.run(run_id)["scenario"] for run_id in monte_carlo.run_ids]
+    seeds = [s["seed"] for s in scenarios]
+    masses = [s["vehicle"]["mass_kg"] for s in scenarios]
+    path = f"/v1/experiments/{monte_carlo.id}/metrics"
+    rows = get_json(base_url, path)["rows"]
+    parquet = pq.read_table(io.BytesIO(get(base_url, path + "?format=parquet")))
+    frame = pd.read_parquet(io.BytesIO(get(base_url, path + "?format=parquet")))
+    csv = pd.read_csv(
+        io.BytesIO(get(base_url, path + "?format=csv")),
+        keep_default_na=False, na_values=[""], dtype={"seed": "uint64"},
+        **({"float_precision": "round_trip"} if int(pd.__version__.split(".")[0]) < 3 else {}),
+    )
+    assert parquet.schema.field("seed").type == pa.uint64()
+    assert column(parquet, "id") == monte_carlo.run_ids == list(csv["id"])
+    assert column(parquet, "seed") == seeds == [row["seed"] for row in rows] == [int(s) for s in csv["seed"]]
+    assert bits(column(parquet, MASS)) == bits(masses) == bits(csv[MASS]) == bits(frame[MASS])
+    assert [row["parameters"][MASS] for row in rows] == masses
+    for name in ("rmse_z", "rms_thrust_rate_4", "compute_seconds"):
+        expected = [row["metrics"][name] for row in rows]
+        assert bits(column(parquet, name)) == bits(expected) == bits(csv[name]) == bits(frame[name]), name
+    metrics = client.metrics(monte_carlo.id)
+    assert list(metrics.index) == monte_carlo.run_ids
+    assert [int(s) for s in metrics["seed"]] == seeds
+    assert bits(metrics[MASS]) == bits(masses)
+
+
+def test_monte_carlo_table_is_indexed_by_metric_and_stat(client, base_url, monte_carlo):
+    table = client.table(monte_carlo.id)
+    assert table.index.names == ["metric", "stat"]
+    assert table.attrs["status"] == "complete" and table.attrs["run_ids"] == monte_carlo.run_ids
+    json_table = get_json(base_url, f"/v1/experiments/{monte_carlo.id}/table")
+    assert json_table["samples_per_column"] == 4
+    assert list(table.index) == [(row["metric"], row["stat"]) for row in json_table["rows"]]
+    assert bits(table["PID"]) == bits([row["values"][0] for row in json_table["rows"]])
+    assert table.loc[("samples", "count"), "PID"] == 4
