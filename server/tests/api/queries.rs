@@ -1,5 +1,6 @@
 //! Queries at scale: the synthetic fixture lists as its spec says, and every list filter's query
-//! plan searches an index (no full scan of `runs`).
+//! plan (each filter alone and in combinations) searches an index in page order (no full scan of
+//! `runs`, no sort of its matches).
 
 use rovlab_server::fixtures::{FixtureSpec, insert_fixture};
 use rovlab_server::store::{RunFilter, RunStatus, Store};
@@ -42,6 +43,31 @@ fn filters(experiment: &str, tag: &str) -> Vec<(&'static str, RunFilter)> {
                 ..Default::default()
             },
         ),
+        (
+            "tag and status",
+            RunFilter {
+                status: Some(RunStatus::Done),
+                tag: Some(tag.into()),
+                ..Default::default()
+            },
+        ),
+        (
+            "experiment and controller",
+            RunFilter {
+                experiment_id: Some(experiment.into()),
+                controller_key: Some("mpc".into()),
+                ..Default::default()
+            },
+        ),
+        (
+            "experiment, status and tag",
+            RunFilter {
+                experiment_id: Some(experiment.into()),
+                status: Some(RunStatus::Failed),
+                tag: Some(tag.into()),
+                ..Default::default()
+            },
+        ),
     ]
 }
 
@@ -65,6 +91,11 @@ async fn every_list_filter_searches_an_index() {
         assert!(
             !plan.iter().any(|step| step.starts_with("SCAN runs")),
             "{name}: a full scan of runs: {text}"
+        );
+        // A page is read in index order and stops at its size: sorting would read every match.
+        assert!(
+            !plan.iter().any(|step| step.contains("TEMP B-TREE")),
+            "{name}: sorts its matches: {text}"
         );
         assert!(
             plan.iter().any(|step| step.contains("USING INDEX")
