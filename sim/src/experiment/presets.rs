@@ -205,8 +205,6 @@ pub const HEAVY_PID_KD: [f64; 4] = [80.0, 80.0, 120.0, 5.0];
 pub const HEAVY_SMC_K_TAU: [f64; 4] = [80.0, 80.0, 130.0, 3.0];
 pub const HEAVY_SMC_KI: [f64; 4] = [0.3; 4];
 
-/// Variants of the paper preset.
-
 /// A suite of runs labelled by controller: `paper` is Table 1's five columns.
 pub fn suite(name: &str, variant: Option<&str>) -> Result<Vec<(String, Scenario)>, SpecError> {
     suite_on(name, variant, None)
