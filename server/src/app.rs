@@ -362,10 +362,10 @@ async fn reap_once(service: &Service) {
     }
 }
 
-/// How often the WAL is copied into the database.
-const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(250);
+/// How often the WAL is checkpointed and freed pages returned.
+const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(200);
 
-/// Checkpoints the WAL off the writer connection until shutdown (see [`Store::checkpoint`]).
+/// Keeps the WAL and the database file their size until shutdown (see [`Store::maintain`]).
 async fn checkpoint_periodically(store: Store, mut phase: watch::Receiver<Phase>) {
     let mut tick = tokio::time::interval(CHECKPOINT_INTERVAL);
     loop {
@@ -373,7 +373,7 @@ async fn checkpoint_periodically(store: Store, mut phase: watch::Receiver<Phase>
             _ = tick.tick() => {}
             _ = phase.changed() => return,
         }
-        if let Err(error) = store.checkpoint().await {
+        if let Err(error) = store.maintain().await {
             warn_fault(
                 &CHECKPOINT_LOG,
                 store.health(),

@@ -13,8 +13,8 @@ use std::time::Duration;
 use sqlx::Row;
 
 use crate::clock::{new_id, now_ms};
-use crate::domain::{RunOutcome, RunStatus};
-use crate::store::{DbResult, MetricRow, Store, insert_trace};
+use crate::domain::{RunOutcome, RunStatus, TraceRetention};
+use crate::store::{DbResult, MetricRow, Store, insert_trace, trace_retention};
 use crate::trace_codec::{self, EncodedTrace};
 
 /// A run held by a worker.
@@ -25,8 +25,8 @@ pub struct Claim {
     pub attempt: i64,
     pub scenario_json: String,
     pub duration_s: f64,
-    /// Store the trace with the result (false: metrics only).
-    pub keep_trace: bool,
+    /// How much of the trace to store with the result.
+    pub trace: TraceRetention,
 }
 
 /// A series reported with a run, encoded like trace chunks.
@@ -49,6 +49,8 @@ pub struct FinishedRun {
     pub progress: f64,
     pub metrics: Vec<MetricRow>,
     pub trace: Option<EncodedTrace>,
+    /// Every how many rows of the simulation one was kept in `trace` (1: all).
+    pub trace_decimation: u32,
     pub series: Vec<EncodedSeries>,
 }
 
@@ -88,7 +90,7 @@ pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
          started_ms = ?, progress = 0 \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
-         RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace",
+         RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace, trace_decimate",
     )
     .bind(&token)
     .bind(lease_end(lease))
@@ -125,7 +127,7 @@ pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
         attempt: row.try_get("attempts")?,
         scenario_json,
         duration_s: row.try_get("duration_s")?,
-        keep_trace: row.try_get("keep_trace")?,
+        trace: trace_retention(row.try_get("keep_trace")?, row.try_get("trace_decimate")?),
     }))
 }
 
@@ -195,7 +197,14 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
         insert.build().execute(&mut *tx).await?;
     }
     if let Some(trace) = &finished.trace {
-        insert_trace(&mut tx, &claim.run_id, trace, trace_codec::ENCODING).await?;
+        insert_trace(
+            &mut tx,
+            &claim.run_id,
+            trace,
+            trace_codec::ENCODING,
+            finished.trace_decimation,
+        )
+        .await?;
     }
     for series in &finished.series {
         sqlx::query(

@@ -119,6 +119,11 @@ impl StorageHealth {
         }
     }
 
+    /// The database file this health is about.
+    pub fn database(&self) -> &Path {
+        &self.database
+    }
+
     pub fn record_fault(&self, cause: &str) {
         *self.last_fault.lock().expect("health lock") = Some((Instant::now(), cause.to_string()));
     }

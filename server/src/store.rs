@@ -10,19 +10,21 @@ use std::path::Path;
 use std::time::Duration;
 
 use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
-    SqliteSynchronous,
+    SqliteAutoVacuum, SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions,
+    SqliteRow, SqliteSynchronous,
 };
 use sqlx::{QueryBuilder, Row, Sqlite};
 
 use crate::clock::now_ms;
-pub use crate::domain::{RunOutcome, RunStatus};
+pub use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::storage::StorageHealth;
 use crate::trace_codec::EncodedTrace;
 
 mod edits;
+mod maintenance;
 mod probe;
 pub use edits::{DeletedRun, Patch};
+pub use maintenance::{JOURNAL_SIZE_LIMIT_BYTES, Maintenance, WAL_RESTART_BYTES, wal_path};
 
 pub type DbResult<T> = Result<T, sqlx::Error>;
 
@@ -63,16 +65,18 @@ pub struct RunRecord {
     pub created_ms: i64,
     pub started_ms: Option<i64>,
     pub finished_ms: Option<i64>,
+    /// How much of its trace the run stores (or stored) when it ends.
+    pub trace: TraceRetention,
 }
 
 const RUN_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms";
+     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate";
 
 /// [`RUN_COLUMNS`] without the scenario: what listings read.
 const RUN_SUMMARY_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, '' AS scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms";
+     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate";
 
 /// A run's scenario, with the patch and its batch's base when it is stored as one.
 const RUN_SCENARIO_COLUMNS: &str = "scenario_patch_json, \
@@ -126,7 +130,13 @@ fn run_from_row(row: &SqliteRow) -> DbResult<RunRecord> {
         created_ms: row.try_get("created_ms")?,
         started_ms: row.try_get("started_ms")?,
         finished_ms: row.try_get("finished_ms")?,
+        trace: trace_retention(row.try_get("keep_trace")?, row.try_get("trace_decimate")?),
     })
+}
+
+/// The retention stored as `keep_trace` (false: none) and `trace_decimate` (1: full).
+pub(crate) fn trace_retention(keep_trace: bool, decimate: i64) -> TraceRetention {
+    TraceRetention::from_stride(keep_trace.then(|| u32::try_from(decimate).unwrap_or(1)))
 }
 
 fn decode_error(column: &str, value: &str) -> sqlx::Error {
@@ -152,8 +162,8 @@ pub struct NewRun {
     pub idempotency_key: Option<String>,
     /// Fingerprint of the request, so a reused idempotency key with another request is caught.
     pub request_hash: Option<String>,
-    /// Store the trace when the run ends (metrics are always stored).
-    pub keep_trace: bool,
+    /// How much of the trace to store when the run ends (metrics are always stored).
+    pub trace: TraceRetention,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -293,12 +303,23 @@ impl Store {
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Normal)
             .busy_timeout(Duration::from_secs(5))
-            .foreign_keys(true);
+            .foreign_keys(true)
+            .pragma(
+                "journal_size_limit",
+                maintenance::JOURNAL_SIZE_LIMIT_BYTES.to_string(),
+            );
+        // See `maintenance`: the writer never checkpoints on commit, and freed pages are
+        // returned incrementally.
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
             .min_connections(1)
             .acquire_timeout(Duration::from_secs(30))
-            .connect_with(options.clone().pragma("wal_autocheckpoint", "0"))
+            .connect_with(
+                options
+                    .clone()
+                    .auto_vacuum(SqliteAutoVacuum::Incremental)
+                    .pragma("wal_autocheckpoint", "0"),
+            )
             .await?;
         MIGRATOR
             .run(&writer)
@@ -314,22 +335,14 @@ impl Store {
             .acquire_timeout(Duration::from_secs(30))
             .connect_with(options.clone().pragma("wal_autocheckpoint", "0"))
             .await?;
-        Ok(Store {
+        let store = Store {
             writer,
             reader,
             checkpointer,
             health: std::sync::Arc::new(StorageHealth::new(path)),
-        })
-    }
-
-    /// Copies committed pages from the WAL into the database without blocking the writer
-    /// (`PASSIVE`). The writer never checkpoints itself (`wal_autocheckpoint = 0`): a checkpoint
-    /// after a commit would stall every submission queued behind it.
-    pub async fn checkpoint(&self) -> DbResult<()> {
-        sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
-            .execute(&self.checkpointer)
-            .await
-            .map(|_| ())
+        };
+        store.enable_incremental_vacuum().await?;
+        Ok(store)
     }
 
     pub(crate) fn writer(&self) -> &SqlitePool {
@@ -438,8 +451,8 @@ impl Store {
             let seq: i64 = sqlx::query_scalar(
                 "INSERT INTO runs (id, experiment_id, position, label, name, tags_json, controller, controller_key, \
                  scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, created_ms, \
-                 scenario_patch_json, client, keep_trace) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
+                 scenario_patch_json, client, keep_trace, trace_decimate) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
             )
             .bind(&run.id)
             .bind(experiment.map(|e| e.id.as_str()))
@@ -462,7 +475,8 @@ impl Store {
             .bind(now)
             .bind(patch)
             .bind(options.client)
-            .bind(run.keep_trace)
+            .bind(run.trace.stride().is_some())
+            .bind(run.trace.stride().map_or(1, i64::from))
             .fetch_one(&mut *tx)
             .await?;
             for tag in &run.tags {
@@ -825,10 +839,11 @@ pub(crate) async fn insert_trace(
     run_id: &str,
     trace: &EncodedTrace,
     encoding: &str,
+    decimation: u32,
 ) -> DbResult<()> {
     sqlx::query(
-        "INSERT INTO traces (run_id, columns_json, derived_json, row_count, chunk_rows, encoding, raw_bytes, stored_bytes) \
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        "INSERT INTO traces (run_id, columns_json, derived_json, row_count, chunk_rows, encoding, raw_bytes, stored_bytes, decimation) \
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(run_id)
     .bind(serde_json::to_string(&trace.columns).unwrap_or_else(|_| "[]".into()))
@@ -838,6 +853,7 @@ pub(crate) async fn insert_trace(
     .bind(encoding)
     .bind(trace.raw_bytes() as i64)
     .bind(trace.stored_bytes() as i64)
+    .bind(i64::from(decimation))
     .execute(&mut *tx)
     .await?;
     for batch in trace.chunks.chunks(100) {

@@ -26,6 +26,37 @@ struct StatusLabel {
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct PhaseLabel {
+    phase: &'static str,
+}
+
+/// The phases of a run's life in a worker, as `rovlab_run_phase_seconds_total` labels them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Taking a run from the queue (its transaction and rebuilding its scenario).
+    Claim,
+    /// The simulation itself.
+    Simulate,
+    /// Encoding the trace, metrics and series for storage (on the simulation thread).
+    Encode,
+    /// Writing the result: waiting for the writer and the transaction that ends the run.
+    Store,
+}
+
+impl Phase {
+    pub const ALL: [Phase; 4] = [Phase::Claim, Phase::Simulate, Phase::Encode, Phase::Store];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Phase::Claim => "claim",
+            Phase::Simulate => "simulate",
+            Phase::Encode => "encode",
+            Phase::Store => "store",
+        }
+    }
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct FormLabel {
     form: &'static str,
 }
@@ -50,6 +81,8 @@ pub struct Telemetry {
     queue_capacity: Gauge,
     utilisation: Gauge<f64, AtomicU64>,
     trace_bytes: Family<FormLabel, Gauge>,
+    /// Worker time per phase of a run, so a benchmark can split where a run's time goes.
+    phase_seconds: Family<PhaseLabel, SecondsCounter>,
 }
 
 /// The gauges read at scrape time: the queue from the store, the workers from the process.
@@ -82,6 +115,7 @@ impl Default for Telemetry {
             queue_capacity: Gauge::default(),
             utilisation: Gauge::default(),
             trace_bytes: Family::default(),
+            phase_seconds: Family::default(),
         };
         // Every label is shown from the start, at zero.
         for status in RunStatus::ALL {
@@ -89,6 +123,9 @@ impl Default for Telemetry {
         }
         for status in ENDED {
             let _ = telemetry.finished.get_or_create(&label(status));
+        }
+        for phase in Phase::ALL {
+            let _ = telemetry.phase_seconds.get_or_create(&phase_label(phase));
         }
         telemetry.register();
         telemetry
@@ -98,6 +135,12 @@ impl Default for Telemetry {
 fn label(status: RunStatus) -> StatusLabel {
     StatusLabel {
         status: status.as_str(),
+    }
+}
+
+fn phase_label(phase: Phase) -> PhaseLabel {
+    PhaseLabel {
+        phase: phase.as_str(),
     }
 }
 
@@ -175,6 +218,18 @@ impl Telemetry {
             "Bytes of stored traces, raw f64 and encoded.",
             self.trace_bytes.clone(),
         );
+        registry.register(
+            "rovlab_run_phase_seconds",
+            "Worker time spent per phase of a run: claim, simulate, encode, store.",
+            self.phase_seconds.clone(),
+        );
+    }
+
+    /// A worker spent `elapsed` in `phase` of one run.
+    pub fn phase(&self, phase: Phase, elapsed: Duration) {
+        self.phase_seconds
+            .get_or_create(&phase_label(phase))
+            .inc_by(elapsed.as_secs_f64());
     }
 
     pub fn runs_submitted(&self, count: usize) {
@@ -278,6 +333,7 @@ mod tests {
             "rovlab_trace_bytes{form=\"raw\"} 800",
             "rovlab_trace_bytes{form=\"stored\"} 100",
             "# TYPE rovlab_run_duration_seconds histogram",
+            "rovlab_run_phase_seconds_total{phase=\"encode\"} 0.0",
         ] {
             assert!(text.lines().any(|l| l == line), "{line} missing:\n{text}");
         }

@@ -19,13 +19,13 @@ use rovlab_sim::experiment::channels::ChannelSet;
 use rovlab_sim::experiment::trace::Trace;
 use rovlab_sim::{Outcome, RunResult, Scenario, parse_scenario};
 
-use crate::domain::{RunOutcome, RunStatus};
+use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::queue::{self, Claim, EncodedSeries, FinishedRun, Renewal};
 use crate::run_control::{Registry, RunControl, StopReason};
 use crate::service::events::{EventBus, RunEvent};
 use crate::storage::{FAULT_LOG_INTERVAL, Throttle, fault_cause, warn_fault};
 use crate::store::{MetricRow, Store};
-use crate::telemetry::Telemetry;
+use crate::telemetry::{Phase as RunPhase, Telemetry};
 use crate::trace_codec::{DEFAULT_CHUNK_ROWS, encode_chunk, encode_trace};
 
 /// What a worker needs of the rest of the server, and no more.
@@ -71,8 +71,10 @@ pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::
         if *phase.borrow() != Phase::Running {
             break;
         }
+        let claiming = Instant::now();
         match queue::claim(&context.store, context.lease).await {
             Ok(Some(claim)) => {
+                context.telemetry.phase(RunPhase::Claim, claiming.elapsed());
                 let span = info_span!("run", run_id = %claim.run_id, attempt = claim.attempt, worker = index);
                 let started = Instant::now();
                 execute(&context, claim).instrument(span).await;
@@ -98,6 +100,8 @@ struct Simulated {
     result: Result<RunResult, String>,
     wall_time: Duration,
     encoded: Option<FinishedRun>,
+    /// Time spent encoding the result after the simulation.
+    encode_time: Duration,
 }
 
 /// What becomes of a run once its simulation thread has ended.
@@ -118,6 +122,14 @@ async fn execute(context: &WorkerContext, claim: Claim) {
     let mut lease_until = Instant::now() + context.lease;
     let simulation = spawn_simulation(context, &claim, control.clone());
     let joined = renew_until_done(context, &claim, &control, simulation, &mut lease_until).await;
+    if let Ok(simulated) = &joined {
+        context
+            .telemetry
+            .phase(RunPhase::Simulate, simulated.wall_time);
+        context
+            .telemetry
+            .phase(RunPhase::Encode, simulated.encode_time);
+    }
     match settle(joined, &control) {
         Settled::Discard => warn!("lease lost: the result is discarded"),
         Settled::HandBack => match queue::release(&context.store, &claim).await {
@@ -127,7 +139,9 @@ async fn execute(context: &WorkerContext, claim: Claim) {
             }
         },
         Settled::Store(finished) => {
-            store_until_lease_ends(context, &claim, &finished, &control, lease_until).await
+            let storing = Instant::now();
+            store_until_lease_ends(context, &claim, &finished, &control, lease_until).await;
+            context.telemetry.phase(RunPhase::Store, storing.elapsed());
         }
     }
     context.running.remove(&claim.run_id);
@@ -156,7 +170,7 @@ fn spawn_simulation(
     let run_id = claim.run_id.clone();
     let time_limit = context.run_timeout;
     let duration_s = claim.duration_s;
-    let keep_trace = claim.keep_trace;
+    let trace = claim.trace;
     let span = tracing::Span::current();
     tokio::task::spawn_blocking(move || {
         let _span = span.enter();
@@ -167,10 +181,7 @@ fn spawn_simulation(
             &events,
             &run_id,
             time_limit,
-            Encoding {
-                duration_s,
-                keep_trace,
-            },
+            Encoding { duration_s, trace },
         )
     })
 }
@@ -178,8 +189,8 @@ fn spawn_simulation(
 /// What the stored result needs beside the simulation's output.
 struct Encoding {
     duration_s: f64,
-    /// Encode the trace (false: metrics and series only).
-    keep_trace: bool,
+    /// How much of the trace to encode (none: metrics and series only).
+    trace: TraceRetention,
 }
 
 /// Simulates a stored scenario, publishing progress and stopping when `control` says so, then
@@ -203,6 +214,7 @@ fn simulate(
         Err(error) => Err(format!("the stored scenario is invalid: {error}")),
     };
     let wall_time = started.elapsed();
+    let encoding_started = Instant::now();
     let encoded = result
         .as_ref()
         .ok()
@@ -221,6 +233,7 @@ fn simulate(
         result,
         wall_time,
         encoded,
+        encode_time: encoding_started.elapsed(),
     }
 }
 
@@ -449,6 +462,7 @@ fn failed(error: String, wall_time: Duration) -> FinishedRun {
         progress: 0.0,
         metrics: Vec::new(),
         trace: None,
+        trace_decimation: 1,
         series: Vec::new(),
     }
 }
@@ -523,13 +537,14 @@ fn encode_result(
                 value: Some(*value),
             }),
     );
-    let trace = encoding.keep_trace.then(|| {
-        encode_trace(
-            &result.trace.columns,
-            &result.trace.data,
-            DEFAULT_CHUNK_ROWS,
-            &derivable_channels(scenario, &result.trace),
-        )
+    let stride = encoding.trace.stride();
+    let trace = stride.map(|stride| {
+        let derived = derivable_channels(scenario, &result.trace);
+        let columns = &result.trace.columns;
+        match decimated(&result.trace.data, stride) {
+            None => encode_trace(columns, &result.trace.data, DEFAULT_CHUNK_ROWS, &derived),
+            Some(data) => encode_trace(columns, &data, DEFAULT_CHUNK_ROWS, &derived),
+        }
     });
     let series = result
         .series
@@ -550,6 +565,18 @@ fn encode_result(
         progress,
         metrics,
         trace,
+        trace_decimation: stride.unwrap_or(1),
         series,
     }
+}
+
+/// Rows 0, k, 2k, ... of every channel, or `None` when every row is kept (k = 1). The derived
+/// channels are functions of their row, so they are rebuilt from the kept rows exactly.
+fn decimated(data: &[Vec<f64>], stride: u32) -> Option<Vec<Vec<f64>>> {
+    let stride = usize::try_from(stride).ok().filter(|k| *k > 1)?;
+    Some(
+        data.iter()
+            .map(|values| values.iter().step_by(stride).copied().collect())
+            .collect(),
+    )
 }

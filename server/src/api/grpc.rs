@@ -9,7 +9,7 @@ use rovlab_sim::experiment::table::Units;
 
 use super::error::to_status;
 use super::grpc_edits as edits;
-use crate::domain::{RunOutcome, RunStatus};
+use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::pb;
 use crate::service::{
     Comparison, ComparisonRequest, ExperimentRequest, ExperimentView, ListRuns, RunEvent,
@@ -69,6 +69,16 @@ impl GrpcApi {
         serde_json::from_str(text)
             .map(Some)
             .map_err(|error| ServiceError::malformed(field, format!("must be valid JSON: {error}")))
+    }
+
+    /// `trace_json`: a trace retention, or `None` when empty.
+    fn trace_field(&self, text: &str) -> Result<Option<TraceRetention>, ServiceError> {
+        self.json_field("trace_json", text)?
+            .map(|value| {
+                TraceRetention::from_json(&value)
+                    .map_err(|rule| ServiceError::invalid("trace_json", rule))
+            })
+            .transpose()
     }
 }
 
@@ -236,6 +246,7 @@ impl pb::experiments_server::Experiments for GrpcApi {
                 variant: optional(message.variant),
                 name: optional(message.name),
                 tags: message.tags,
+                trace: self.trace_field(&message.trace_json)?,
                 idempotency_key: optional(message.idempotency_key),
                 client: Some(client),
             })
@@ -437,6 +448,7 @@ impl pb::experiments_server::Experiments for GrpcApi {
                 sweep,
                 name: optional(message.name),
                 tags: message.tags,
+                trace: self.trace_field(&message.trace_json)?,
                 idempotency_key: optional(message.idempotency_key),
                 client: Some(client),
             })

@@ -8,6 +8,7 @@ use serde_json::Value;
 
 use super::request::{self, ExperimentRequest, ResolvedRun};
 use super::{ServiceError, limits};
+use crate::domain::TraceRetention;
 use crate::scenario_patch;
 
 /// What a batch may hold.
@@ -31,8 +32,8 @@ pub struct BatchRun {
     /// Empty when `patch` is given.
     pub scenario_json: String,
     pub patch: Option<String>,
-    /// Store the trace (false for Monte Carlo samples beyond `keep_traces`).
-    pub keep_trace: bool,
+    /// How much of the trace to store (none for Monte Carlo samples beyond `keep_traces`).
+    pub trace: crate::domain::TraceRetention,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -91,7 +92,11 @@ pub fn expand(
                 run.scenario_json
             },
             scenario_hash: run.scenario_hash,
-            keep_trace: run.keep_trace,
+            // The experiment's retention, but none for the samples Monte Carlo drops.
+            trace: match run.trace {
+                TraceRetention::Full => request.trace.unwrap_or_default(),
+                other => other,
+            },
             label: run.label,
             patch,
         });

@@ -134,7 +134,7 @@ impl Service {
             duration_s: run.duration_s,
             idempotency_key: None,
             request_hash: None,
-            keep_trace: run.keep_trace,
+            trace: run.trace,
         }
     }
 

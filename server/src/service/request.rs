@@ -13,6 +13,11 @@ use rovlab_sim::experiment::scenario::{merge_patch, scenario_from_value};
 use rovlab_sim::{Scenario, experiment::presets};
 
 use super::ServiceError;
+use crate::domain::TraceRetention;
+
+/// Monte Carlo samples per column whose traces are kept when `keep_traces` is not given: enough
+/// to look at a few runs of each controller; the rest store metrics only.
+pub const DEFAULT_KEEP_TRACES: usize = 5;
 
 /// Longest run or experiment name (characters).
 pub const MAX_NAME_CHARS: usize = 200;
@@ -44,6 +49,11 @@ pub struct RunRequest {
     pub name: Option<String>,
     #[serde(default)]
     pub tags: Vec<String>,
+    /// How much of the trace to store: `"full"` (default), `{"decimate": k}` (every k-th row,
+    /// lossless) or `"none"` (metrics only).
+    #[serde(default)]
+    #[schema(value_type = Option<TraceRetention>)]
+    pub trace: Option<TraceRetention>,
     /// Resubmitting with the same key returns the same run (REST: the `Idempotency-Key` header).
     #[serde(skip)]
     pub idempotency_key: Option<String>,
@@ -73,13 +83,18 @@ pub struct ExperimentRequest {
     /// scenario seed and, per `vary` entry, a value drawn for a JSON pointer into the scenario:
     /// `{"path": "/payloads/0/shape/density_kg_m3", "distribution": "normal", "mean": 1000,
     /// "std": 50}`, `uniform` (low, high), `log_normal` (mu, sigma of ln x), `choice` (values).
-    /// `keep_traces: K` stores the traces of the first K samples of each column only (default
-    /// all); metrics are kept for every run.
+    /// `keep_traces: K` stores the traces (as `trace` says) of the first K samples of each column
+    /// only (default 5); the others keep metrics only.
     #[schema(value_type = Option<Object>)]
     pub monte_carlo: Option<MonteCarloSpec>,
     pub name: Option<String>,
     #[serde(default)]
     pub tags: Vec<String>,
+    /// The trace retention of every run (as a run's `trace`); Monte Carlo samples beyond
+    /// `keep_traces` store none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<TraceRetention>)]
+    pub trace: Option<TraceRetention>,
     /// Resubmitting with the same key returns the same experiment (REST: the `Idempotency-Key`
     /// header).
     #[serde(skip)]
@@ -116,8 +131,8 @@ pub struct SweepParameter {
 #[derive(Debug, Clone)]
 pub struct ResolvedRun {
     pub label: String,
-    /// Store the run's trace (false for Monte Carlo samples beyond `keep_traces`).
-    pub keep_trace: bool,
+    /// How much of its trace to store (none for Monte Carlo samples beyond `keep_traces`).
+    pub trace: TraceRetention,
     pub scenario: Scenario,
     /// Canonical JSON (keys sorted): what is stored and rerun.
     pub scenario_json: String,
@@ -133,7 +148,7 @@ impl ResolvedRun {
         let label = label.unwrap_or_else(|| scenario.controller_label());
         ResolvedRun {
             label,
-            keep_trace: true,
+            trace: TraceRetention::Full,
             scenario,
             scenario_json,
             scenario_hash,
@@ -162,7 +177,9 @@ pub fn resolve_run(request: &RunRequest) -> Result<ResolvedRun, ServiceError> {
         Some(patch) => patched(&scenario, patch, "overrides")?,
         None => scenario_from_value(scenario).map_err(|e| ServiceError::spec(e, "scenario"))?,
     };
-    Ok(ResolvedRun::new(None, scenario))
+    let mut run = ResolvedRun::new(None, scenario);
+    run.trace = request.trace.unwrap_or_default();
+    Ok(run)
 }
 
 /// The base scenario as JSON (not yet validated: overrides may still fix it).
@@ -545,7 +562,7 @@ fn resolve_monte_carlo(
                 }
             }
         }
-        let keep = spec.keep_traces.unwrap_or(spec.runs);
+        let keep = spec.keep_traces.unwrap_or(DEFAULT_KEEP_TRACES);
         for sample in monte_carlo.samples() {
             let mut value = base.clone();
             sample.apply(&mut value);
@@ -555,7 +572,9 @@ fn resolve_monte_carlo(
                 ServiceError::invalid(e.field, format!("{} (Monte Carlo sample {label})", e.rule))
             })?;
             let mut run = ResolvedRun::new(Some(label), scenario);
-            run.keep_trace = sample.index < keep;
+            if sample.index >= keep {
+                run.trace = TraceRetention::None;
+            }
             runs.push(run);
         }
     }
@@ -765,7 +784,14 @@ mod tests {
             }
         }
         assert_ne!(density_of(&runs[0]), density_of(&runs[1]));
-        assert!(runs.iter().all(|run| run.keep_trace));
+        let kept: Vec<bool> = runs
+            .iter()
+            .map(|r| r.trace == TraceRetention::Full)
+            .collect();
+        assert!(
+            kept.iter().all(|kept| *kept),
+            "4 samples, under the default of 5 kept"
+        );
     }
 
     #[test]
@@ -781,7 +807,10 @@ mod tests {
         let labels: Vec<_> = runs.iter().map(|r| r.label.as_str()).collect();
         assert_eq!(labels[0], "/controller/kp/2=100 #0");
         assert_eq!(labels[5], "/controller/kp/2=200 #2");
-        let kept: Vec<bool> = runs.iter().map(|r| r.keep_trace).collect();
+        let kept: Vec<bool> = runs
+            .iter()
+            .map(|r| r.trace == TraceRetention::Full)
+            .collect();
         assert_eq!(kept, [true, false, false, true, false, false]);
     }
 

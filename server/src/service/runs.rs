@@ -49,7 +49,7 @@ impl Service {
             duration_s: resolved.scenario.duration_s(),
             idempotency_key: None,
             request_hash: None,
-            keep_trace: resolved.keep_trace,
+            trace: resolved.trace,
         }
     }
 
@@ -83,8 +83,15 @@ impl Service {
         let mut run = self.new_run(&resolved, None, name, request.tags.clone());
         if let Some(key) = not_empty(request.idempotency_key.clone()) {
             request::validate_idempotency_key(&key)?;
-            let fingerprint =
-                serde_json::json!([resolved.scenario_hash, run.name, run.tags]).to_string();
+            // The retention joins the fingerprint only when it is not the default, so keys
+            // stored before it existed still match.
+            let mut fingerprint = serde_json::json!([resolved.scenario_hash, run.name, run.tags]);
+            if run.trace != crate::domain::TraceRetention::Full
+                && let Some(parts) = fingerprint.as_array_mut()
+            {
+                parts.push(run.trace.to_json());
+            }
+            let fingerprint = fingerprint.to_string();
             run.request_hash = Some(request::sha256_hex(fingerprint.as_bytes()));
             run.idempotency_key = Some(key);
         }
@@ -167,6 +174,7 @@ impl Service {
             created_at: rfc3339(run.created_ms),
             started_at: run.started_ms.map(rfc3339),
             finished_at: run.finished_ms.map(rfc3339),
+            trace: run.trace,
             name: run.name,
             id: run.id,
         }

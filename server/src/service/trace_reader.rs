@@ -155,9 +155,15 @@ impl Service {
     ) -> Result<TracePlan, ServiceError> {
         let run = self.record(id).await?;
         let Some(info) = self.inner.store.trace_info(id).await? else {
+            let rule = if run.trace == crate::domain::TraceRetention::None {
+                "the run was submitted with \"trace\": \"none\": it stores metrics only, no trace"
+                    .to_string()
+            } else {
+                format!("the run is {} and has no trace", run.status.as_str())
+            };
             return Err(ServiceError::Conflict {
                 field: "id".into(),
-                rule: format!("the run is {} and has no trace", run.status.as_str()),
+                rule,
             });
         };
         check_request(request)?;

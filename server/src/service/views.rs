@@ -42,6 +42,9 @@ pub struct RunView {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+    /// How much of the trace is stored: `"full"`, `{"decimate": k}` or `"none"`.
+    #[schema(value_type = crate::domain::TraceRetention)]
+    pub trace: crate::domain::TraceRetention,
 }
 
 /// A run in a listing: a [`RunView`] without the scenario (which can be megabytes; read it from

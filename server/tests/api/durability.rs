@@ -67,7 +67,7 @@ fn new_run(id: &str) -> NewRun {
         duration_s: 70.0,
         idempotency_key: None,
         request_hash: None,
-        keep_trace: true,
+        trace: Default::default(),
     }
 }
 
@@ -85,6 +85,7 @@ fn finished() -> FinishedRun {
             value: Some(1.0),
         }],
         trace: None,
+        trace_decimation: 1,
         series: vec![],
     }
 }

@@ -13,6 +13,7 @@ mod helpers;
 mod hostile;
 mod monte_carlo;
 mod reads;
+mod retention;
 mod runs;
 mod series;
 mod validation;

@@ -1,0 +1,205 @@
+//! End-to-end throughput (issue 14 "Throughput"): `cargo bench -p rovlab-server --bench throughput`.
+//!
+//! Starts the real server in-process on 127.0.0.1:0 with a temporary database and as many workers
+//! as cores. For each retention (full lossless traces, then metrics only: `"trace": "none"`),
+//! 8 REST clients submit paper-PID runs back to back; the clock runs from the first submission
+//! until the last run is stored done. Prints runs/s end to end, the submit latency over the whole
+//! window (the workers simulating meanwhile), the worker time per run split into claim, simulate,
+//! encode and store (from `rovlab_run_phase_seconds_total`), and the database's bytes per run.
+//!
+//! `ROVLAB_BENCH_RUNS` (default 2000) sets the runs per retention; `ROVLAB_BENCH_QUICK=1` uses 400.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use rovlab_server::app::Application;
+use rovlab_server::config::Config;
+use serde_json::{Value, json};
+
+const CLIENTS: usize = 8;
+const PHASES: [&str; 4] = ["claim", "simulate", "encode", "store"];
+
+fn percentile(sorted: &[Duration], p: f64) -> Duration {
+    if sorted.is_empty() {
+        return Duration::ZERO;
+    }
+    sorted[((sorted.len() as f64 - 1.0) * p).round() as usize]
+}
+
+fn ms(d: Duration) -> String {
+    format!("{:.2} ms", d.as_secs_f64() * 1e3)
+}
+
+struct Bench {
+    base: String,
+    http: reqwest::Client,
+}
+
+impl Bench {
+    async fn submit(&self, body: &Value) {
+        let response = self
+            .http
+            .post(format!("{}/v1/runs", self.base))
+            .json(body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 202, "{}", response.text().await.unwrap());
+    }
+
+    /// The `/metrics` samples, by name with labels (`rovlab_runs{status="done"}`).
+    async fn metrics(&self) -> HashMap<String, f64> {
+        let text = self
+            .http
+            .get(format!("{}/metrics", self.base))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        text.lines()
+            .filter(|line| !line.starts_with('#'))
+            .filter_map(|line| {
+                let (name, value) = line.rsplit_once(' ')?;
+                Some((name.to_string(), value.parse().ok()?))
+            })
+            .collect()
+    }
+
+    async fn done(&self) -> f64 {
+        self.metrics().await["rovlab_runs{status=\"done\"}"]
+    }
+}
+
+fn phase_seconds(metrics: &HashMap<String, f64>, phase: &str) -> f64 {
+    metrics
+        .get(&format!(
+            "rovlab_run_phase_seconds_total{{phase=\"{phase}\"}}"
+        ))
+        .copied()
+        .unwrap_or(0.0)
+}
+
+fn main() {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(bench());
+}
+
+async fn bench() {
+    let quick = std::env::var_os("ROVLAB_BENCH_QUICK").is_some();
+    let total: usize = std::env::var("ROVLAB_BENCH_RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(if quick { 400 } else { 2000 });
+    let dir = tempfile::tempdir().unwrap();
+    let database = dir.path().join("throughput.db");
+    let mut config = Config::with_database(database.clone());
+    config.listen = "127.0.0.1:0".parse().unwrap();
+    config.max_queue = 1_000_000;
+    let workers = config.worker_count();
+    let application = Application::build(config).await.unwrap();
+    let base = format!("http://{}", application.local_addr());
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(application.run(async move {
+        let _ = stopped.await;
+    }));
+    let bench = Arc::new(Bench {
+        base,
+        http: reqwest::Client::new(),
+    });
+    while bench
+        .http
+        .get(format!("{}/readyz", bench.base))
+        .send()
+        .await
+        .is_err()
+    {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    println!(
+        "rovlab-server throughput bench: {workers} workers, {} cores, {total} paper-PID runs per retention, {CLIENTS} clients",
+        std::thread::available_parallelism().map_or(1, usize::from)
+    );
+    let mut stored_before = 0;
+    for (name, trace) in [
+        ("full lossless traces", json!("full")),
+        ("metrics only", json!("none")),
+    ] {
+        let body = json!({"preset": "paper", "controller": "pid", "trace": trace});
+        let before = bench.metrics().await;
+        let done_before = bench.done().await;
+        let started = Instant::now();
+        let mut handles = Vec::new();
+        for _ in 0..CLIENTS {
+            let bench = bench.clone();
+            let body = body.clone();
+            handles.push(tokio::spawn(async move {
+                let mut latencies = Vec::new();
+                for _ in 0..total / CLIENTS {
+                    let sent = Instant::now();
+                    bench.submit(&body).await;
+                    latencies.push(sent.elapsed());
+                }
+                latencies
+            }));
+        }
+        let mut latencies = Vec::new();
+        for handle in handles {
+            latencies.extend(handle.await.unwrap());
+        }
+        let submitted_in = started.elapsed();
+        let runs = (total / CLIENTS * CLIENTS) as f64;
+        while bench.done().await < done_before + runs {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        let elapsed = started.elapsed();
+        let after = bench.metrics().await;
+        latencies.sort();
+        println!("{name}:");
+        println!(
+            "  {:.0} runs/s end to end ({runs} runs stored done in {:.2} s; all submitted after {:.2} s)",
+            runs / elapsed.as_secs_f64(),
+            elapsed.as_secs_f64(),
+            submitted_in.as_secs_f64()
+        );
+        println!(
+            "  submit latency: p50 {} p99 {} max {}",
+            ms(percentile(&latencies, 0.5)),
+            ms(percentile(&latencies, 0.99)),
+            ms(*latencies.last().unwrap())
+        );
+        let split: Vec<String> = PHASES
+            .iter()
+            .map(|phase| {
+                let seconds = phase_seconds(&after, phase) - phase_seconds(&before, phase);
+                format!("{phase} {:.2} ms", seconds / runs * 1e3)
+            })
+            .collect();
+        println!(
+            "  worker time per run ({workers} workers): {}",
+            split.join(", ")
+        );
+        let stored = database_bytes(&database);
+        println!(
+            "  database + WAL: {:.1} MB, {:.0} kB per run",
+            stored as f64 / 1e6,
+            (stored.saturating_sub(stored_before)) as f64 / runs / 1e3
+        );
+        stored_before = stored;
+    }
+    let _ = stop.send(());
+    server.await.unwrap().unwrap();
+}
+
+/// Bytes of the database file and its WAL.
+fn database_bytes(database: &std::path::Path) -> u64 {
+    let size = |path: std::path::PathBuf| std::fs::metadata(path).map_or(0, |m| m.len());
+    let mut wal = database.as_os_str().to_owned();
+    wal.push("-wal");
+    size(database.to_path_buf()) + size(wal.into())
+}
