@@ -16,4 +16,5 @@ mod reads;
 mod retention;
 mod runs;
 mod series;
+mod space;
 mod validation;
