@@ -17,6 +17,7 @@ use crate::api::serve::{self, ConnectionLimits};
 use crate::api::{self, auth, auth::Guard, auth::Tokens};
 use crate::config::Config;
 use crate::queue;
+use crate::result_writer::ResultWriter;
 use crate::run_control::StopReason;
 use crate::service::Service;
 use crate::storage::{FAULT_LOG_INTERVAL, Throttle, warn_fault};
@@ -169,10 +170,14 @@ impl Background {
     fn start(service: &Service) -> Self {
         let mut tasks = JoinSet::new();
         let (phase, phase_rx) = watch::channel(Phase::Running);
-        let context = worker_context(service);
+        let (results, writer) = ResultWriter::new(service.store().clone());
+        let context = worker_context(service, results);
         for index in 0..service.config().worker_count() {
             tasks.spawn(worker::run_worker(context.clone(), index, phase_rx.clone()));
         }
+        drop(context);
+        // Ends when the last worker has ended and its last result is stored.
+        tasks.spawn(writer);
         tasks.spawn(reap_periodically(service.clone(), phase_rx.clone()));
         tasks.spawn(checkpoint_periodically(
             service.store().clone(),
@@ -303,7 +308,7 @@ async fn close_servers(mut servers: JoinSet<()>) {
 }
 
 /// The parts of the service the workers share with it.
-fn worker_context(service: &Service) -> WorkerContext {
+fn worker_context(service: &Service, results: ResultWriter) -> WorkerContext {
     WorkerContext {
         store: service.store().clone(),
         events: service.events().clone(),
@@ -312,6 +317,7 @@ fn worker_context(service: &Service) -> WorkerContext {
         work: service.work_signal().clone(),
         lease: service.config().lease(),
         run_timeout: service.config().run_timeout(),
+        results,
     }
 }
 

@@ -11,6 +11,7 @@ pub mod clock;
 pub mod config;
 pub mod domain;
 pub mod queue;
+pub mod result_writer;
 pub mod run_control;
 pub mod scenario_patch;
 pub mod service;

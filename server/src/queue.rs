@@ -161,7 +161,28 @@ pub async fn renew(
 /// Ends a claimed run and stores its results, all in one transaction. Returns false (storing
 /// nothing) when the claim is no longer current.
 pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbResult<bool> {
+    Ok(finish_many(store, &[(claim, finished)]).await?[0])
+}
+
+/// Ends several claimed runs and stores their results in one transaction (a group commit: one
+/// `BEGIN IMMEDIATE` and one WAL commit for all). Per run, true when stored; false (nothing
+/// written for it) when its claim is no longer current. An error stores none of them.
+pub async fn finish_many(store: &Store, results: &[(&Claim, &FinishedRun)]) -> DbResult<Vec<bool>> {
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    let mut stored = Vec::with_capacity(results.len());
+    for (claim, finished) in results {
+        stored.push(write_finished(&mut tx, claim, finished).await?);
+    }
+    tx.commit().await?;
+    Ok(stored)
+}
+
+/// Ends one run inside the caller's transaction, when `claim` still holds it.
+async fn write_finished(
+    tx: &mut sqlx::SqliteConnection,
+    claim: &Claim,
+    finished: &FinishedRun,
+) -> DbResult<bool> {
     let updated = sqlx::query(
         "UPDATE runs SET status = ?, outcome = ?, outcome_time_s = ?, error = ?, wall_time_s = ?, progress = ?, \
          finished_ms = ?, claim_token = NULL, lease_expires_ms = NULL \
@@ -180,7 +201,6 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
     .await?
     .rows_affected();
     if updated != 1 {
-        tx.rollback().await?;
         return Ok(false);
     }
     // One multi-row INSERT per 200 metrics: the writer connection is shared by every submission.
@@ -198,7 +218,7 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
     }
     if let Some(trace) = &finished.trace {
         insert_trace(
-            &mut tx,
+            &mut *tx,
             &claim.run_id,
             trace,
             trace_codec::ENCODING,
@@ -218,7 +238,6 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
         .execute(&mut *tx)
         .await?;
     }
-    tx.commit().await?;
     Ok(true)
 }
 

@@ -21,6 +21,7 @@ use rovlab_sim::{Outcome, RunResult, Scenario, parse_scenario};
 
 use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::queue::{self, Claim, EncodedSeries, FinishedRun, Renewal};
+use crate::result_writer::ResultWriter;
 use crate::run_control::{Registry, RunControl, StopReason};
 use crate::service::events::{EventBus, RunEvent};
 use crate::storage::{FAULT_LOG_INTERVAL, Throttle, fault_cause, warn_fault};
@@ -41,6 +42,8 @@ pub struct WorkerContext {
     pub lease: Duration,
     /// Wall-time limit of one run.
     pub run_timeout: Duration,
+    /// Where finished runs are stored (grouped into shared transactions).
+    pub results: ResultWriter,
 }
 
 /// The pool's phase, set by the application on shutdown.
@@ -65,8 +68,11 @@ static CLAIM_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
 static RENEW_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
 static STORE_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
 
-/// One worker: claims and runs until the phase leaves `Running`.
+/// One worker: claims and runs until the phase leaves `Running`. A run's result is stored while
+/// the worker simulates its next run (at most one result of each worker waits to be stored), so
+/// the cores simulate while the writer writes.
 pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::Receiver<Phase>) {
+    let mut storing: Option<tokio::task::JoinHandle<()>> = None;
     loop {
         if *phase.borrow() != Phase::Running {
             break;
@@ -77,8 +83,11 @@ pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::
                 context.telemetry.phase(RunPhase::Claim, claiming.elapsed());
                 let span = info_span!("run", run_id = %claim.run_id, attempt = claim.attempt, worker = index);
                 let started = Instant::now();
-                execute(&context, claim).instrument(span).await;
-                context.telemetry.run_executed(started.elapsed());
+                let store = execute(&context, Arc::new(claim), started)
+                    .instrument(span)
+                    .await;
+                wait_stored(storing.take()).await;
+                storing = store;
             }
             Ok(None) => {
                 tokio::select! {
@@ -92,6 +101,16 @@ pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::
                 tokio::time::sleep(Duration::from_secs(1)).await;
             }
         }
+    }
+    wait_stored(storing).await;
+}
+
+async fn wait_stored(storing: Option<tokio::task::JoinHandle<()>>) {
+    if let Some(Err(error)) = match storing {
+        Some(handle) => Some(handle.await),
+        None => None,
+    } {
+        warn!(%error, "storing a result panicked; its lease will expire and it will rerun");
     }
 }
 
@@ -114,8 +133,13 @@ enum Settled {
     Discard,
 }
 
-/// Runs one claimed run to its end and stores the result (or hands the run back).
-async fn execute(context: &WorkerContext, claim: Claim) {
+/// Runs one claimed run to its end (begun at `started`) and starts storing the result, returning
+/// that task (or hands the run back, or drops it).
+async fn execute(
+    context: &WorkerContext,
+    claim: Arc<Claim>,
+    started: Instant,
+) -> Option<tokio::task::JoinHandle<()>> {
     let control = context.running.insert(&claim.run_id);
     context.events.publish(running_event(&claim, 0.0));
     info!("run started");
@@ -139,12 +163,21 @@ async fn execute(context: &WorkerContext, claim: Claim) {
             }
         },
         Settled::Store(finished) => {
-            let storing = Instant::now();
-            store_until_lease_ends(context, &claim, &finished, &control, lease_until).await;
-            context.telemetry.phase(RunPhase::Store, storing.elapsed());
+            let context = context.clone();
+            let store = async move {
+                let storing = Instant::now();
+                let finished = Arc::new(finished);
+                store_until_lease_ends(&context, &claim, finished, &control, lease_until).await;
+                context.telemetry.phase(RunPhase::Store, storing.elapsed());
+                context.running.remove(&claim.run_id);
+                context.telemetry.run_executed(started.elapsed());
+            };
+            return Some(tokio::spawn(store.in_current_span()));
         }
     }
     context.running.remove(&claim.run_id);
+    context.telemetry.run_executed(started.elapsed());
+    None
 }
 
 /// A `running` event of `claim` at `progress` (0 to 1).
@@ -376,15 +409,15 @@ fn panic_message(join_error: JoinError) -> String {
 /// counting the attempt. The cause shows in the run's `error` while it lasts.
 async fn store_until_lease_ends(
     context: &WorkerContext,
-    claim: &Claim,
-    finished: &FinishedRun,
+    claim: &Arc<Claim>,
+    finished: Arc<FinishedRun>,
     control: &RunControl,
     mut lease_until: Instant,
 ) {
     let mut wait = STORE_RETRY_FIRST;
     loop {
-        let error = match queue::finish(&context.store, claim, finished).await {
-            Ok(stored) => return announce_stored(context, claim, finished, stored),
+        let error = match context.results.store(claim.clone(), finished.clone()).await {
+            Ok(stored) => return announce_stored(context, claim, &finished, stored),
             Err(error) => error,
         };
         let cause = fault_cause(&error).unwrap_or_else(|| error.to_string());

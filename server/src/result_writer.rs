@@ -1,0 +1,83 @@
+//! Group commit of finished runs: workers hand their encoded results to one task, which stores
+//! whatever has gathered meanwhile (up to [`MAX_GROUP`]) in one transaction
+//! ([`queue::finish_many`]). Under load that is one `BEGIN IMMEDIATE` and one WAL commit for
+//! several runs, and the writer connection, which submissions share, is taken less often.
+//!
+//! A group the store refuses is retried run by run, so each worker learns its own run's fate
+//! (and a fault in one result cannot fail the others).
+
+use std::sync::Arc;
+
+use tokio::sync::{mpsc, oneshot};
+
+use crate::queue::{self, Claim, FinishedRun};
+use crate::store::{DbResult, Store};
+
+/// Most runs stored in one transaction.
+pub const MAX_GROUP: usize = 16;
+
+struct Pending {
+    claim: Arc<Claim>,
+    finished: Arc<FinishedRun>,
+    reply: oneshot::Sender<DbResult<bool>>,
+}
+
+/// The workers' handle on the group-commit task.
+#[derive(Clone)]
+pub struct ResultWriter {
+    sender: mpsc::Sender<Pending>,
+}
+
+impl ResultWriter {
+    /// A handle and the task to run (spawn it); the task ends once every handle is dropped and
+    /// the last group is stored.
+    pub fn new(store: Store) -> (ResultWriter, impl Future<Output = ()> + Send + 'static) {
+        let (sender, receiver) = mpsc::channel(4 * MAX_GROUP);
+        (ResultWriter { sender }, write_groups(store, receiver))
+    }
+
+    /// Stores a finished run (see [`queue::finish`]): true when stored, false when its claim
+    /// was no longer current.
+    pub async fn store(&self, claim: Arc<Claim>, finished: Arc<FinishedRun>) -> DbResult<bool> {
+        let (reply, answer) = oneshot::channel();
+        let pending = Pending {
+            claim,
+            finished,
+            reply,
+        };
+        if self.sender.send(pending).await.is_err() {
+            return Err(sqlx::Error::PoolClosed);
+        }
+        answer.await.unwrap_or(Err(sqlx::Error::PoolClosed))
+    }
+}
+
+async fn write_groups(store: Store, mut receiver: mpsc::Receiver<Pending>) {
+    let mut group = Vec::with_capacity(MAX_GROUP);
+    while receiver.recv_many(&mut group, MAX_GROUP).await > 0 {
+        store_group(&store, std::mem::take(&mut group)).await;
+    }
+}
+
+async fn store_group(store: &Store, group: Vec<Pending>) {
+    let results: Vec<(&Claim, &FinishedRun)> = group
+        .iter()
+        .map(|pending| (pending.claim.as_ref(), pending.finished.as_ref()))
+        .collect();
+    match queue::finish_many(store, &results).await {
+        Ok(stored) => {
+            for (pending, stored) in group.into_iter().zip(stored) {
+                let _ = pending.reply.send(Ok(stored));
+            }
+        }
+        Err(error) if group.len() == 1 => {
+            let _ = group.into_iter().next().map(|p| p.reply.send(Err(error)));
+        }
+        Err(_) => {
+            for pending in group {
+                let stored = queue::finish(store, &pending.claim, &pending.finished).await;
+                let _ = pending.reply.send(stored);
+            }
+        }
+    }
+}
