@@ -22,8 +22,10 @@ pub const ENCODING: &str = "f64-polypredict-zigzag-shuffle8-zstd";
 /// 7001-row run touches one blob per channel, and long runs can still be read in ranges.
 pub const DEFAULT_CHUNK_ROWS: usize = 8192;
 
-/// zstd level: on the paper PID trace, 3 gives 652 kB, 9 643 kB, 19 634 kB at 4x the time.
-const ZSTD_LEVEL: i32 = 3;
+/// zstd level. On the paper PID trace (its 30 stored channels, predicted and shuffled), level 1
+/// gives 425.3 kB in 3.0 ms, 3 gives 424.4 kB in 6.6 ms, -1 429.5 kB in 2.3 ms (measured under
+/// load, 2026-12-16): the predictor has done the work, so a faster level loses 0.2%.
+const ZSTD_LEVEL: i32 = 1;
 
 /// Predictors: the order of the polynomial extrapolation from previous samples (0: none,
 /// 1: previous sample, 2: linear, 3: quadratic). Orders above 1 only pay off for smooth signals,
@@ -128,18 +130,20 @@ pub fn encode_chunk(values: &[f64]) -> Vec<u8> {
     let probe = &values[..values.len().min(ORDER_PROBE_ROWS)];
     let order = (0..=MAX_ORDER)
         .min_by_key(|&order| {
-            residuals(probe, order)
-                .iter()
-                .map(|w| u64::from(64 - w.leading_zeros()))
-                .sum::<u64>()
+            let mut bits = 0u64;
+            for_each_residual(probe, order, |_, w| {
+                bits += u64::from(64 - w.leading_zeros())
+            });
+            bits
         })
         .expect("at least one predictor");
-    let words = residuals(values, order);
-    let compressed = zstd::bulk::compress(&shuffle(&words), ZSTD_LEVEL)
-        .expect("zstd compression of an in-memory buffer cannot fail");
-    let mut blob = Vec::with_capacity(compressed.len() + 1);
-    blob.push(order);
-    blob.extend_from_slice(&compressed);
+    let shuffled = shuffled_residuals(values, order);
+    // The header byte, then the compressed frame written in place after it.
+    let mut blob = vec![0u8; 1 + zstd::zstd_safe::compress_bound(shuffled.len())];
+    blob[0] = order;
+    let written = zstd::bulk::compress_to_buffer(&shuffled, &mut blob[1..], ZSTD_LEVEL)
+        .expect("zstd compression into a buffer of the bound cannot fail");
+    blob.truncate(1 + written);
     blob
 }
 
@@ -201,16 +205,59 @@ const EXTRAPOLATION: [[f64; MAX_ORDER as usize + 1]; MAX_ORDER as usize + 1] = {
 
 /// Each sample's bit pattern minus its prediction's (wrapping), zigzag-mapped so small
 /// differences of either sign have zero high bytes.
+#[cfg(test)]
 fn residuals(values: &[f64], order: u8) -> Vec<u64> {
-    (0..values.len())
-        .map(|i| {
-            zigzag(
-                values[i]
-                    .to_bits()
-                    .wrapping_sub(predict(values, i, order).to_bits()),
-            )
-        })
-        .collect()
+    let mut words = Vec::with_capacity(values.len());
+    for_each_residual(values, order, |_, word| words.push(word));
+    words
+}
+
+/// [`residuals`] byte-shuffled (see [`shuffle`]), without the intermediate words.
+fn shuffled_residuals(values: &[f64], order: u8) -> Vec<u8> {
+    let n = values.len();
+    let mut out = vec![0u8; n * 8];
+    for_each_residual(values, order, |i, word| {
+        for (k, byte) in word.to_le_bytes().into_iter().enumerate() {
+            out[k * n + i] = byte;
+        }
+    });
+    out
+}
+
+/// Calls `emit(i, residual)` for every sample in order. The predictor's order is a constant of
+/// each instance ([`residuals_of`]), so its loop unrolls; the arithmetic is [`predict`]'s, term
+/// by term, so the bits are the same.
+fn for_each_residual(values: &[f64], order: u8, emit: impl FnMut(usize, u64)) {
+    match order {
+        0 => residuals_of::<0>(values, emit),
+        1 => residuals_of::<1>(values, emit),
+        2 => residuals_of::<2>(values, emit),
+        3 => residuals_of::<3>(values, emit),
+        4 => residuals_of::<4>(values, emit),
+        5 => residuals_of::<5>(values, emit),
+        6 => residuals_of::<6>(values, emit),
+        7 => residuals_of::<7>(values, emit),
+        8 => residuals_of::<8>(values, emit),
+        9 => residuals_of::<9>(values, emit),
+        _ => residuals_of::<10>(values, emit),
+    }
+}
+
+fn residuals_of<const N: usize>(values: &[f64], mut emit: impl FnMut(usize, u64)) {
+    let residual =
+        |value: f64, prediction: f64| zigzag(value.to_bits().wrapping_sub(prediction.to_bits()));
+    let head = N.min(values.len());
+    for (i, &value) in values.iter().enumerate().take(head) {
+        emit(i, residual(value, predict(values, i, N as u8)));
+    }
+    let coefficients = &EXTRAPOLATION[N];
+    for i in head..values.len() {
+        let mut prediction = 0.0;
+        for k in 1..=N {
+            prediction += coefficients[k] * values[i - k];
+        }
+        emit(i, residual(values[i], prediction));
+    }
 }
 
 fn zigzag(difference: u64) -> u64 {
@@ -223,6 +270,7 @@ fn unzigzag(word: u64) -> u64 {
 }
 
 /// Byte plane `k` (little-endian byte `k` of every word) is stored contiguously.
+#[cfg(test)]
 fn shuffle(words: &[u64]) -> Vec<u8> {
     let n = words.len();
     let mut out = vec![0u8; n * 8];
@@ -252,6 +300,35 @@ mod tests {
 
     fn same_bits(a: &[f64], b: &[f64]) -> bool {
         a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+    }
+
+    #[test]
+    fn the_unrolled_predictors_give_the_bits_of_the_definition() {
+        let values: Vec<f64> = (0..500)
+            .map(|i| (i as f64 * 0.01).sin() * 3.0 + if i % 97 == 0 { f64::NAN } else { 0.0 })
+            .collect();
+        for order in 0..=MAX_ORDER {
+            let definition: Vec<u64> = (0..values.len())
+                .map(|i| {
+                    zigzag(
+                        values[i]
+                            .to_bits()
+                            .wrapping_sub(predict(&values, i, order).to_bits()),
+                    )
+                })
+                .collect();
+            assert_eq!(residuals(&values, order), definition, "order {order}");
+            assert_eq!(
+                shuffled_residuals(&values, order),
+                shuffle(&definition),
+                "order {order}"
+            );
+            assert_eq!(
+                residuals(&values[..3], order).len(),
+                3,
+                "shorter than the order"
+            );
+        }
     }
 
     #[test]
