@@ -318,6 +318,7 @@ fn worker_context(service: &Service, results: ResultWriter) -> WorkerContext {
         lease: service.config().lease(),
         run_timeout: service.config().run_timeout(),
         results,
+        workers: service.config().worker_count(),
     }
 }
 

@@ -84,17 +84,30 @@ fn lease_end(lease: Duration) -> i64 {
 
 /// Claims the oldest queued run, if any.
 pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
+    claim_beyond(store, lease, 0).await
+}
+
+/// Claims the oldest queued run when more than `keep_queued` runs are queued (so a busy worker
+/// taking its next run ahead leaves the last ones to idle workers).
+pub async fn claim_beyond(
+    store: &Store,
+    lease: Duration,
+    keep_queued: usize,
+) -> DbResult<Option<Claim>> {
     let token = new_id("claim");
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let row = sqlx::query(
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
          started_ms = ?, progress = 0 \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
+         AND (SELECT COUNT(*) FROM (SELECT 1 FROM runs WHERE status = 'queued' LIMIT ?)) > ? \
          RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace, trace_decimate",
     )
     .bind(&token)
     .bind(lease_end(lease))
     .bind(now_ms())
+    .bind(keep_queued as i64 + 1)
+    .bind(keep_queued as i64)
     .fetch_optional(&mut *tx)
     .await?;
     let Some(row) = row else {

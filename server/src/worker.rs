@@ -25,7 +25,7 @@ use crate::result_writer::ResultWriter;
 use crate::run_control::{Registry, RunControl, StopReason};
 use crate::service::events::{EventBus, RunEvent};
 use crate::storage::{FAULT_LOG_INTERVAL, Throttle, fault_cause, warn_fault};
-use crate::store::{MetricRow, Store};
+use crate::store::{DbResult, MetricRow, Store};
 use crate::telemetry::{Phase as RunPhase, Telemetry};
 use crate::trace_codec::{DEFAULT_CHUNK_ROWS, encode_chunk, encode_trace};
 
@@ -44,6 +44,8 @@ pub struct WorkerContext {
     pub run_timeout: Duration,
     /// Where finished runs are stored (grouped into shared transactions).
     pub results: ResultWriter,
+    /// Workers in the pool (a worker takes its next run ahead only beyond this many queued).
+    pub workers: usize,
 }
 
 /// The pool's phase, set by the application on shutdown.
@@ -73,19 +75,27 @@ static STORE_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
 /// the cores simulate while the writer writes.
 pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::Receiver<Phase>) {
     let mut storing: Option<tokio::task::JoinHandle<()>> = None;
+    let mut next: Option<Prefetched> = None;
     loop {
         if *phase.borrow() != Phase::Running {
             break;
         }
-        let claiming = Instant::now();
-        match queue::claim(&context.store, context.lease).await {
+        let claimed = match next.take() {
+            Some(prefetched) => match still_held(&context, prefetched).await {
+                Some(claim) => Ok(Some(claim)),
+                None => timed_claim(&context, 0).await,
+            },
+            None => timed_claim(&context, 0).await,
+        };
+        match claimed {
             Ok(Some(claim)) => {
-                context.telemetry.phase(RunPhase::Claim, claiming.elapsed());
                 let span = info_span!("run", run_id = %claim.run_id, attempt = claim.attempt, worker = index);
                 let started = Instant::now();
-                let store = execute(&context, Arc::new(claim), started)
-                    .instrument(span)
-                    .await;
+                let (store, prefetched) = tokio::join!(
+                    execute(&context, Arc::new(claim), started).instrument(span),
+                    prefetch(&context, &phase),
+                );
+                next = prefetched;
                 wait_stored(storing.take()).await;
                 storing = store;
             }
@@ -102,7 +112,68 @@ pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::
             }
         }
     }
+    if let Some(prefetched) = next
+        && let Err(error) = queue::release(&context.store, &prefetched.claim).await
+    {
+        warn!(%error, "handing a run taken ahead back failed; its lease will expire");
+    }
     wait_stored(storing).await;
+}
+
+/// A run claimed while the worker simulated the one before.
+struct Prefetched {
+    claim: Claim,
+    at: Instant,
+}
+
+/// Claims a run (when more than `keep_queued` are queued), counting the time as the claim phase.
+async fn timed_claim(context: &WorkerContext, keep_queued: usize) -> DbResult<Option<Claim>> {
+    let claiming = Instant::now();
+    let claimed = queue::claim_beyond(&context.store, context.lease, keep_queued).await;
+    if let Ok(Some(_)) = &claimed {
+        context.telemetry.phase(RunPhase::Claim, claiming.elapsed());
+    }
+    claimed
+}
+
+/// Takes the next run while this one simulates, so the claim's transaction is off the critical
+/// path; only while more runs are queued than there are workers, so the last ones go to idle
+/// workers rather than wait behind a busy one.
+async fn prefetch(context: &WorkerContext, phase: &watch::Receiver<Phase>) -> Option<Prefetched> {
+    if *phase.borrow() != Phase::Running {
+        return None;
+    }
+    match timed_claim(context, context.workers).await {
+        Ok(Some(claim)) => Some(Prefetched {
+            claim,
+            at: Instant::now(),
+        }),
+        Ok(None) => None,
+        Err(error) => {
+            warn_fault(&CLAIM_LOG, context.store.health(), "claiming a run", &error);
+            None
+        }
+    }
+}
+
+/// A prefetched claim, its lease renewed if a third of it has passed; `None` when it was lost.
+async fn still_held(context: &WorkerContext, prefetched: Prefetched) -> Option<Claim> {
+    if prefetched.at.elapsed() < context.lease / 3 {
+        return Some(prefetched.claim);
+    }
+    match queue::renew(&context.store, &prefetched.claim, context.lease, 0.0).await {
+        Ok(Renewal::Renewed { .. }) => Some(prefetched.claim),
+        Ok(Renewal::Lost) => None,
+        Err(error) => {
+            warn_fault(
+                &RENEW_LOG,
+                context.store.health(),
+                "renewing a lease",
+                &error,
+            );
+            None
+        }
+    }
 }
 
 async fn wait_stored(storing: Option<tokio::task::JoinHandle<()>>) {
