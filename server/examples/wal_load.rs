@@ -235,6 +235,12 @@ async fn main() {
         runs as f64 / elapsed,
         (database + file_bytes(&wal)) as f64 / runs.max(1) as f64 / 1e3,
     );
+    let written_mb = (database + file_bytes(&wal)) as f64 / 1e6;
+    if written_mb < 2.0 * options.max_wal_mb {
+        println!(
+            "note: only {written_mb:.0} MB were written, under twice the limit: a light test of the bound on this machine"
+        );
+    }
     let mut failed = false;
     if largest > options.max_wal_mb {
         eprintln!(

@@ -7,6 +7,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 TARGET=$(scripts/target-dir)
-cargo build -p rovlab-server --bin rovlab-server --example load
+cargo build -p rovlab-server --bin rovlab-server --example load --example wal_load
 timeout --kill-after=10 300 "$TARGET/debug/examples/load" --seconds "${LOAD_SECONDS:-10}" \
   --server "$TARGET/debug/rovlab-server"
+
+# The database stays its size (issue 14): 8 clients write full paper-PID traces and read them back
+# for WAL_SECONDS (default 60); fails if the -wal file ever passes 64 MB (see server/examples/wal_load.rs).
+timeout --kill-after=10 300 "$TARGET/debug/examples/wal_load" --seconds "${WAL_SECONDS:-60}" \
+  --max-wal-mb 64 --min-runs 30 --server "$TARGET/debug/rovlab-server"
