@@ -15,6 +15,9 @@ use crate::store::{DbResult, Store};
 
 /// Most runs stored in one transaction.
 pub const MAX_GROUP: usize = 16;
+/// Most trace bytes stored in one transaction (a group holds at least one run): submissions wait
+/// for the writer while a group is written, so a group is kept to a few milliseconds of writing.
+pub const MAX_GROUP_BYTES: usize = 2 << 20;
 
 struct Pending {
     claim: Arc<Claim>,
@@ -53,9 +56,24 @@ impl ResultWriter {
 }
 
 async fn write_groups(store: Store, mut receiver: mpsc::Receiver<Pending>) {
-    let mut group = Vec::with_capacity(MAX_GROUP);
-    while receiver.recv_many(&mut group, MAX_GROUP).await > 0 {
-        store_group(&store, std::mem::take(&mut group)).await;
+    let mut received = Vec::with_capacity(MAX_GROUP);
+    while receiver.recv_many(&mut received, MAX_GROUP).await > 0 {
+        let mut group = Vec::with_capacity(received.len());
+        let mut bytes = 0;
+        for pending in received.drain(..) {
+            let size = pending
+                .finished
+                .trace
+                .as_ref()
+                .map_or(0, |trace| trace.stored_bytes());
+            if !group.is_empty() && bytes + size > MAX_GROUP_BYTES {
+                store_group(&store, std::mem::take(&mut group)).await;
+                bytes = 0;
+            }
+            bytes += size;
+            group.push(pending);
+        }
+        store_group(&store, group).await;
     }
 }
 

@@ -246,8 +246,9 @@ async fn follow_experiment(
 }
 
 /// The keys of an experiment request (`POST /v1/experiments`).
-const EXPERIMENT_KEYS: [&str; 9] = [
+const EXPERIMENT_KEYS: [&str; 10] = [
     "preset",
+    "trace",
     "variant",
     "controller",
     "base",
@@ -314,6 +315,7 @@ fn experiment_request(text: &str, source: &str) -> anyhow::Result<pb::SubmitExpe
         runs_json: json_field("runs"),
         sweep_json: json_field("sweep"),
         monte_carlo_json: json_field("monte_carlo"),
+        trace_json: json_field("trace"),
         name: text_field("name")?,
         tags,
         idempotency_key: String::new(),
