@@ -1,7 +1,7 @@
 //! End-to-end throughput (issue 14 "Throughput"): `cargo bench -p rovlab-server --bench throughput`.
 //!
 //! Starts the real server in-process on 127.0.0.1:0 with a temporary database and as many workers
-//! as cores. For each retention (full lossless traces, then metrics only: `"trace": "none"`),
+//! as cores. For each retention (full lossless traces, every 10th row, then metrics only: `"trace": "none"`),
 //! 8 REST clients submit paper-PID runs back to back; the clock runs from the first submission
 //! until the last run is stored done. Prints runs/s end to end, the submit latency over the whole
 //! window (the workers simulating meanwhile), the worker time per run split into claim, simulate,
@@ -128,6 +128,7 @@ async fn bench() {
     let mut stored_before = 0;
     for (name, trace) in [
         ("full lossless traces", json!("full")),
+        ("every 10th row", json!({"decimate": 10})),
         ("metrics only", json!("none")),
     ] {
         let body = json!({"preset": "paper", "controller": "pid", "trace": trace});
@@ -185,10 +186,13 @@ async fn bench() {
             split.join(", ")
         );
         let stored = database_bytes(&database);
+        let trace_bytes = after["rovlab_trace_bytes{form=\"stored\"}"]
+            - before["rovlab_trace_bytes{form=\"stored\"}"];
         println!(
-            "  database + WAL: {:.1} MB, {:.0} kB per run",
+            "  database + WAL: {:.1} MB, {:.0} kB per run ({:.0} kB of it trace blobs)",
             stored as f64 / 1e6,
-            (stored.saturating_sub(stored_before)) as f64 / runs / 1e3
+            (stored.saturating_sub(stored_before)) as f64 / runs / 1e3,
+            trace_bytes / runs / 1e3
         );
         stored_before = stored;
     }
