@@ -3,10 +3,12 @@
 //! commanded, through the filter's own copy of the vehicle parameters and thruster layout.
 //! Measurements arrive asynchronously from any set of sensors, at their own rates and late by their
 //! latencies: a late sample is applied at the step it was taken and the filter replays the steps
-//! since through the stored transition matrices (covariance exactly, the mean's correction to first
-//! order), re-applying the samples fused meanwhile. Covariance
-//! updates are in Joseph form, one scalar channel at a time (the sensor noise is diagonal), and the
-//! covariance is re-symmetrised, so it stays symmetric positive definite.
+//! since through the stored linearisations (covariance exactly, the mean's correction to first
+//! order), re-applying the samples fused meanwhile. The mean is integrated every plant step; the
+//! covariance only when a sample or the caller needs it, over at most `covariance_period_s` at a
+//! time. Covariance updates are in Joseph form, one scalar channel at a time (the sensor noise is
+//! diagonal), computed on the upper triangle and mirrored, so it stays exactly symmetric (and
+//! positive definite).
 
 use std::collections::VecDeque;
 
@@ -69,6 +71,14 @@ pub struct EkfSettings {
     /// How often the transition matrix Φ is re-linearised (s); between, the last Φ propagates the
     /// covariance (the mean is always integrated by RK4 on the full model).
     pub linearisation_period_s: f64,
+    /// Longest interval (s) the covariance is propagated over at once; it is brought forward only
+    /// when a sample or the caller needs it, and at least this often.
+    #[serde(default = "default_covariance_period_s")]
+    pub covariance_period_s: f64,
+}
+
+fn default_covariance_period_s() -> f64 {
+    0.02
 }
 
 impl Default for EkfSettings {
@@ -87,6 +97,7 @@ impl Default for EkfSettings {
                 0.1, 0.1, 0.1, 0.02, 0.02, 0.05, 0.05, 0.05, 0.05, 0.02, 0.02, 0.02,
             ],
             linearisation_period_s: 0.1,
+            covariance_period_s: default_covariance_period_s(),
         }
     }
 }
@@ -110,7 +121,9 @@ impl EkfSettings {
             self.linearisation_period_s,
             0.0,
             10.0,
-        )
+        )?;
+        // The Euler step of the covariance is stable for |λ·period| < 1 (λ of the Kaxan ≤ 10/s).
+        check::in_range("covariance_period_s", self.covariance_period_s, 0.0, 0.1)
     }
 }
 
@@ -122,17 +135,56 @@ pub struct EkfModel {
     pub current: Vector3<f64>,
 }
 
+/// One linearisation of the model about the estimate: A = F·Δt (F = ∂f/∂x), A²/2, the one-step
+/// transition Φ = I + A + A²/2, and the columns of A that are not identically zero (f does not
+/// read the position, so the first three are; A² has zero columns where A has).
+#[derive(Debug, Clone)]
+struct Linearisation {
+    a: Covariance,
+    a2_half: Covariance,
+    phi: Covariance,
+    active: Vec<usize>,
+}
+
+impl Linearisation {
+    fn new(jacobian: &Covariance, step_s: f64) -> Self {
+        let a = jacobian * step_s;
+        let a2_half = a * a * 0.5;
+        let active = (0..12)
+            .filter(|&j| a.column(j).iter().any(|v| *v != 0.0))
+            .collect();
+        Self {
+            a,
+            a2_half,
+            phi: Covariance::identity() + a + a2_half,
+            active,
+        }
+    }
+
+    /// G = Φ(mΔt) − I = mA + (mA)²/2, the second-order transition over `m` steps, minus I.
+    fn transition_minus_identity(&self, m: usize) -> Covariance {
+        let m = m as f64;
+        self.a * m + self.a2_half * (m * m)
+    }
+}
+
+/// The covariance before the samples of `step` were fused: where a replay can restart.
+#[derive(Debug, Clone)]
+struct Checkpoint {
+    step: usize,
+    prior_p: Covariance,
+}
+
 /// What the filter remembers of one step, to replay it when a late sample arrives.
 #[derive(Debug, Clone)]
 struct StepRecord {
     step: usize,
     prior_x: State,
-    prior_p: Covariance,
     /// The estimate after this step's samples, from which the next prior was integrated.
     posterior_x: State,
     measurements: Vec<Measurement>,
-    /// Id of the transition matrix Φ this step was propagated with (see `Ekf::transitions`).
-    transition: usize,
+    /// Id of the linearisation this step was predicted with (see `Ekf::linearisations`).
+    linearisation: usize,
     body: usize,
 }
 
@@ -147,15 +199,22 @@ pub struct Ekf {
     process: SVector<f64, 12>,
     step_s: f64,
     x: State,
+    /// The covariance at step `p_step` (with the samples fused there so far): it is propagated
+    /// lazily, when a sample or a caller needs it, at most `covariance_every` steps at a time.
     p: Covariance,
+    p_step: usize,
+    covariance_every: usize,
     history: VecDeque<StepRecord>,
     history_len: usize,
-    /// Re-linearise every this many predictions; the last Φ and the predictions since it.
+    /// Every step at which the covariance was brought forward, oldest first (each inside the history).
+    checkpoints: VecDeque<Checkpoint>,
+    /// Re-linearise every this many predictions; predictions since the last linearisation
+    /// (`None`: re-linearise at the next one).
     linearise_every: usize,
-    last_transition: Option<(Covariance, usize)>,
-    /// Transition matrices still referenced by the history, the first with id `first_transition`.
-    transitions: VecDeque<Covariance>,
-    first_transition: usize,
+    linearisation_age: Option<usize>,
+    /// Linearisations still referenced by the history, the first with id `first_linearisation`.
+    linearisations: VecDeque<Linearisation>,
+    first_linearisation: usize,
     /// Late samples older than the history (dropped).
     pub dropped_late: usize,
 }
@@ -171,6 +230,7 @@ impl Ekf {
         max_delay_steps: usize,
     ) -> Self {
         let p = Covariance::from_diagonal(&SVector::from(settings.initial_std.map(|s| s * s)));
+        let covariance_every = steps_in(settings.covariance_period_s, step_s);
         let mut ekf = Self {
             bodies: vec![model.body],
             thrusters: model.thrusters,
@@ -181,12 +241,19 @@ impl Ekf {
             step_s,
             x: initial,
             p,
+            p_step: 0,
+            covariance_every,
             history: VecDeque::new(),
-            history_len: max_delay_steps + 2,
-            linearise_every: (settings.linearisation_period_s / step_s).round().max(1.0) as usize,
-            last_transition: None,
-            transitions: VecDeque::new(),
-            first_transition: 0,
+            // A late sample restarts from the checkpoint before it, up to `covariance_every` older.
+            history_len: max_delay_steps + covariance_every + 2,
+            checkpoints: VecDeque::from([Checkpoint {
+                step: 0,
+                prior_p: p,
+            }]),
+            linearise_every: steps_in(settings.linearisation_period_s, step_s),
+            linearisation_age: None,
+            linearisations: VecDeque::new(),
+            first_linearisation: 0,
             dropped_late: 0,
         };
         ekf.open_step(0);
@@ -197,91 +264,177 @@ impl Ekf {
         &self.x
     }
 
-    pub fn covariance(&self) -> &Covariance {
+    /// The covariance at the current step, brought forward from the last step it was needed at.
+    pub fn covariance(&mut self) -> &Covariance {
+        self.bring_covariance_forward();
         &self.p
     }
 
     /// The filter's model changes (a payload event it knows of), from the current step on.
     pub fn set_body(&mut self, body: RigidBody) {
         self.bodies.push(body);
-        self.last_transition = None;
+        self.linearisation_age = None;
         if let Some(last) = self.history.back_mut() {
             last.body = self.bodies.len() - 1;
         }
+    }
+
+    fn current_step(&self) -> usize {
+        self.history.back().map_or(0, |r| r.step)
     }
 
     fn open_step(&mut self, step: usize) {
         self.history.push_back(StepRecord {
             step,
             prior_x: self.x,
-            prior_p: self.p,
             posterior_x: self.x,
             measurements: Vec::new(),
-            transition: usize::MAX,
+            linearisation: usize::MAX,
             body: self.bodies.len() - 1,
         });
         while self.history.len() > self.history_len {
             self.history.pop_front();
         }
-        let oldest = self.history.front().map_or(usize::MAX, |r| r.transition);
-        while self.first_transition < oldest && !self.transitions.is_empty() {
-            self.transitions.pop_front();
-            self.first_transition += 1;
+        let first_step = self.history.front().map_or(0, |r| r.step);
+        while self
+            .checkpoints
+            .front()
+            .is_some_and(|c| c.step < first_step)
+        {
+            self.checkpoints.pop_front();
+        }
+        let oldest = self.history.front().map_or(usize::MAX, |r| r.linearisation);
+        while self.first_linearisation < oldest && self.linearisations.len() > 1 {
+            self.linearisations.pop_front();
+            self.first_linearisation += 1;
         }
     }
 
-    /// Fuse the samples delivered at the current step (any sampled since the oldest remembered step).
+    /// Fuse the samples delivered at the current step (any sampled since the oldest remembered
+    /// step). Samples of the current step are fused directly; a late one restarts the filter at
+    /// the checkpoint before it was sampled and replays the steps since.
     pub fn correct(&mut self, measurements: &[Measurement]) {
         let Some(first_step) = self.history.front().map(|r| r.step) else {
             return;
         };
+        let now = self.current_step();
+        let oldest_checkpoint = self.checkpoints.front().map_or(usize::MAX, |c| c.step);
+        let fused_before = self.history.back().map_or(0, |r| r.measurements.len());
         let mut replay_from = None::<usize>;
         for m in measurements {
-            if m.sampled_step < first_step {
+            if m.sampled_step < first_step.max(oldest_checkpoint) || m.sampled_step > now {
                 self.dropped_late += 1;
                 continue;
             }
-            let i = m.sampled_step - first_step;
-            let Some(record) = self.history.get_mut(i) else {
-                self.dropped_late += 1;
-                continue;
-            };
-            record.measurements.push(*m);
-            replay_from = Some(replay_from.map_or(i, |r: usize| r.min(i)));
+            self.history[m.sampled_step - first_step]
+                .measurements
+                .push(*m);
+            if m.sampled_step < now {
+                replay_from =
+                    Some(replay_from.map_or(m.sampled_step, |r: usize| r.min(m.sampled_step)));
+            }
         }
-        if let Some(from) = replay_from {
-            self.replay(from);
+        if let Some(step) = replay_from {
+            self.replay(step);
+            return;
+        }
+        let fused_now = self.history.back().map_or(0, |r| r.measurements.len());
+        if fused_now > fused_before {
+            self.bring_covariance_forward();
+            for i in fused_before..fused_now {
+                let m = self.history.back().expect("a record per step").measurements[i];
+                update(&mut self.x, &mut self.p, &m);
+            }
         }
     }
 
-    /// Re-run the steps from history index `from` to now with their (possibly new) samples.
-    fn replay(&mut self, from: usize) {
-        let (mut x, mut p) = (self.history[from].prior_x, self.history[from].prior_p);
+    /// Propagate the covariance to the current step (its prior there) and remember it.
+    fn bring_covariance_forward(&mut self) {
+        let now = self.current_step();
+        if self.p_step == now {
+            return;
+        }
+        let mut p = self.p;
+        self.propagate_between(&mut p, self.p_step, now);
+        self.p = p;
+        self.p_step = now;
+        self.checkpoints.push_back(Checkpoint {
+            step: now,
+            prior_p: p,
+        });
+    }
+
+    /// Bring `p` from step `from` to step `to` through the linearisations the steps between were
+    /// predicted with, at most `covariance_every` steps per propagation.
+    fn propagate_between(&self, p: &mut Covariance, from: usize, to: usize) {
+        let first_step = self.history[0].step;
+        let mut step = from;
+        while step < to {
+            let id = self.history[step - first_step].linearisation;
+            let mut m = 1;
+            while m < self.covariance_every
+                && step + m < to
+                && self.history[step + m - first_step].linearisation == id
+            {
+                m += 1;
+            }
+            let lin = &self.linearisations[id - self.first_linearisation];
+            propagate_covariance(
+                p,
+                &lin.transition_minus_identity(m),
+                &lin.active,
+                &(self.process * (m as f64 * self.step_s)),
+            );
+            step += m;
+        }
+    }
+
+    /// Re-run the steps from the checkpoint at or before `sampled_step` to now, with every sample
+    /// remembered (the new late ones included).
+    fn replay(&mut self, sampled_step: usize) {
+        let first_step = self.history[0].step;
+        let c = self
+            .checkpoints
+            .iter()
+            .rposition(|c| c.step <= sampled_step)
+            .expect("a checkpoint inside the history precedes every accepted sample");
+        self.checkpoints.truncate(c + 1);
+        let mut p = self.checkpoints[c].prior_p;
+        let mut p_step = self.checkpoints[c].step;
+        let start = p_step - first_step;
         let last = self.history.len() - 1;
-        let process = self.process_noise_step();
-        for i in from..=last {
-            let record = &mut self.history[i];
-            record.prior_x = x;
-            record.prior_p = p;
-            for m in &record.measurements {
-                update(&mut x, &mut p, m);
+        let mut x = self.history[start].prior_x;
+        for i in start..=last {
+            let step = first_step + i;
+            let has_samples = !self.history[i].measurements.is_empty();
+            if step > p_step && (has_samples || i == last || step - p_step >= self.covariance_every)
+            {
+                self.propagate_between(&mut p, p_step, step);
+                p_step = step;
+                self.checkpoints.push_back(Checkpoint { step, prior_p: p });
+            }
+            self.history[i].prior_x = x;
+            for j in 0..self.history[i].measurements.len() {
+                let m = self.history[i].measurements[j];
+                update(&mut x, &mut p, &m);
             }
             if i < last {
                 // The correction of this step's posterior carries to the next prior through Φ
                 // (first order, as the covariance does).
+                let record = &mut self.history[i];
                 let correction = x - record.posterior_x;
                 record.posterior_x = x;
-                let phi = &self.transitions[record.transition - self.first_transition];
+                let phi = &self.linearisations[record.linearisation - self.first_linearisation].phi;
                 x = self.history[i + 1].prior_x + phi * correction;
-                p = propagate_covariance(&p, phi, &process);
-                symmetrise(&mut p);
             }
         }
         self.x = x;
         self.p = p;
+        self.p_step = p_step;
     }
 
-    /// Predict to the next step under the commanded thrust held over the step.
+    /// Predict the mean to the next step under the commanded thrust held over the step (the
+    /// covariance follows when it is next needed).
     pub fn predict(&mut self, commanded_thrust: &Vector4<f64>) {
         let thrust = match self.thruster_tau {
             None => *commanded_thrust,
@@ -297,33 +450,29 @@ impl Ekf {
         let force = self.thrusters.generalised_force(&thrust);
         let body_index = self.history.back().map_or(0, |r| r.body);
         let body = &self.bodies[body_index];
-        let phi = match self.last_transition {
-            Some((phi, age)) if age < self.linearise_every => {
-                self.last_transition = Some((phi, age + 1));
-                phi
-            }
+        match self.linearisation_age {
+            Some(age) if age < self.linearise_every => self.linearisation_age = Some(age + 1),
             _ => {
-                let phi = self.transition(&self.x, &force, body);
-                self.last_transition = Some((phi, 1));
-                self.transitions.push_back(phi);
-                phi
+                let lin = Linearisation::new(&self.jacobian(&self.x, &force, body), self.step_s);
+                self.linearisations.push_back(lin);
+                self.linearisation_age = Some(1);
             }
-        };
-        let transition_id = self.first_transition + self.transitions.len() - 1;
+        }
+        let id = self.first_linearisation + self.linearisations.len() - 1;
         let x = self.propagate_mean(&self.x, &force, body);
-        let mut p = propagate_covariance(&self.p, &phi, &self.process_noise_step());
-        symmetrise(&mut p);
         let posterior = self.x;
         let step = if let Some(record) = self.history.back_mut() {
             record.posterior_x = posterior;
-            record.transition = transition_id;
+            record.linearisation = id;
             record.step + 1
         } else {
             0
         };
         self.x = x;
-        self.p = p;
         self.open_step(step);
+        if step - self.p_step >= self.covariance_every {
+            self.bring_covariance_forward();
+        }
     }
 
     fn propagate_mean(&self, x: &State, force: &Vector6<f64>, body: &RigidBody) -> State {
@@ -338,8 +487,8 @@ impl Ekf {
         })
     }
 
-    /// Φ ≈ I + FΔt + (FΔt)²/2, F = ∂f/∂x by forward differences at x.
-    fn transition(&self, x: &State, force: &Vector6<f64>, body: &RigidBody) -> Covariance {
+    /// F = ∂f/∂x by forward differences at x.
+    fn jacobian(&self, x: &State, force: &Vector6<f64>, body: &RigidBody) -> Covariance {
         let f = |s: &State| {
             dynamics::state_derivative_at(
                 body,
@@ -357,13 +506,13 @@ impl Ekf {
             shifted[j] += h;
             jac.set_column(j, &((f(&shifted) - f0) / h));
         }
-        let a = jac * self.step_s;
-        Covariance::identity() + a + a * a * 0.5
+        jac
     }
+}
 
-    fn process_noise_step(&self) -> Covariance {
-        Covariance::from_diagonal(&(self.process * self.step_s))
-    }
+/// Plant steps in `period_s` (at least one).
+fn steps_in(period_s: f64, step_s: f64) -> usize {
+    (period_s / step_s).round().max(1.0) as usize
 }
 
 /// Sequential scalar Joseph-form updates with one sample.
@@ -378,30 +527,58 @@ fn update(x: &mut State, p: &mut Covariance, m: &Measurement) {
         if m.kind.is_angle(c) {
             innovation = wrap_angle(innovation);
         }
-        let column: SVector<f64, 12> = p.column(s).into_owned();
-        let gain = column / innovation_var;
-        *x += gain * innovation;
+        let column: [f64; 12] = p.column(s).into_owned().into();
+        let gain = column.map(|v| v / innovation_var);
+        for (xi, gi) in x.iter_mut().zip(gain) {
+            *xi += gi * innovation;
+        }
         // Joseph form (I − K·e_sᵀ)·P·(I − K·e_sᵀ)ᵀ + r·K·Kᵀ, expanded for a scalar channel:
-        // P − K·P_sᵀ − P_s·Kᵀ + (P_ss + r)·K·Kᵀ, in O(n²) and symmetric term by term.
+        // P − K·P_sᵀ − P_s·Kᵀ + (P_ss + r)·K·Kᵀ, in O(n²): the upper triangle, mirrored, so P
+        // stays exactly symmetric.
+        let pm = &mut p.data.0;
         for j in 0..12 {
-            for i in 0..12 {
-                p[(i, j)] +=
-                    innovation_var * gain[i] * gain[j] - gain[i] * column[j] - column[i] * gain[j];
+            for i in 0..=j {
+                let v = pm[j][i]
+                    + (innovation_var * gain[i] * gain[j]
+                        - gain[i] * column[j]
+                        - column[i] * gain[j]);
+                pm[j][i] = v;
+                pm[i][j] = v;
             }
         }
     }
 }
 
 /// P' = P + G·P + (G·P)ᵀ + Q_d with G = Φ − I: ΦPΦᵀ + Q_d without its O(Δt²) term G·P·Gᵀ, one
-/// matrix product instead of two (the covariance integrated by Euler at the plant rate, with the
-/// second-order Φ; |λΔt| < 0.1 for the Kaxan, far inside its stability bound).
-fn propagate_covariance(p: &Covariance, phi: &Covariance, process: &Covariance) -> Covariance {
-    let gp = (phi - Covariance::identity()) * p;
-    p + gp + gp.transpose() + process
-}
-
-fn symmetrise(p: &mut Covariance) {
-    *p = (*p + p.transpose()) * 0.5;
+/// matrix product instead of two (the covariance integrated by Euler over `m` plant steps with the
+/// second-order Φ; |λ·mΔt| ≤ 0.2 for the Kaxan at the default period, inside its stability bound).
+/// Only G's `active` (not identically zero) columns enter the product, and P stays exactly
+/// symmetric.
+fn propagate_covariance(
+    p: &mut Covariance,
+    g: &Covariance,
+    active: &[usize],
+    q_diagonal: &SVector<f64, 12>,
+) {
+    let gm = &g.data.0;
+    let pm = &mut p.data.0;
+    let mut gp = [[0.0_f64; 12]; 12];
+    for (j, gp_column) in gp.iter_mut().enumerate() {
+        for &k in active {
+            let pkj = pm[j][k];
+            for (i, v) in gp_column.iter_mut().enumerate() {
+                *v += gm[k][i] * pkj;
+            }
+        }
+    }
+    for j in 0..12 {
+        for i in 0..=j {
+            let v = pm[j][i] + (gp[j][i] + gp[i][j]);
+            pm[j][i] = v;
+            pm[i][j] = v;
+        }
+        pm[j][j] += q_diagonal[j];
+    }
 }
 
 /// Estimation error x − x̂ with the angles wrapped.

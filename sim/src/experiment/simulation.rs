@@ -13,9 +13,7 @@ use crate::control::{
     tracking_error,
 };
 use crate::error::SpecError;
-use crate::estimation::ekf::{
-    Covariance, Ekf, EkfModel, EstimatorSpec, STATE_NAMES, estimation_error, nees,
-};
+use crate::estimation::ekf::{Ekf, EkfModel, EstimatorSpec, STATE_NAMES, estimation_error, nees};
 use crate::estimation::sensors::{Measurement, Sensor};
 use crate::experiment::channels::{ChannelSet, Sample};
 use crate::experiment::metrics::{Metrics, MetricsAccumulator};
@@ -430,7 +428,7 @@ impl<'a> Simulation<'a> {
         if let Some(ekf) = &mut self.estimator {
             ekf.correct(&self.delivered);
             let estimate = *ekf.estimate();
-            self.estimation.record(&plant, &estimate, ekf.covariance());
+            self.estimation.record(&plant, ekf);
             self.estimate = Some(estimate);
             self.estimate_view = Some(ControlView::of(&estimate));
         }
@@ -773,15 +771,17 @@ struct EstimationAccumulator {
 const NEES_EVERY: usize = 10;
 
 impl EstimationAccumulator {
-    fn record(&mut self, truth: &State, estimate: &State, covariance: &Covariance) {
-        let e = estimation_error(truth, estimate);
+    /// The filter's error at this step; its covariance is asked for (brought forward) only when
+    /// a NEES sample is due.
+    fn record(&mut self, truth: &State, ekf: &mut Ekf) {
+        let e = estimation_error(truth, ekf.estimate());
         self.samples += 1;
         for i in 0..12 {
             self.error_squares[i] += e[i] * e[i];
         }
         // NEES needs a Cholesky factorisation: every NEES_EVERY-th step is enough for a mean.
         if (self.samples - 1).is_multiple_of(NEES_EVERY) {
-            self.nees_sum += nees(&e, covariance);
+            self.nees_sum += nees(&e, ekf.covariance());
             self.nees_samples += 1;
         }
     }
