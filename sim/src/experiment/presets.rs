@@ -25,10 +25,10 @@ pub const PAPER_CONTROLLERS: [&str; 5] = ["pid", "mf_hosmc", "mf_hosmc_aw", "mpc
 pub const PRESETS: [&str; 2] = ["paper", "paper-noise"];
 /// Seed of the `paper-noise` preset (the paper's year of submission and its month, 2016-11).
 pub const PAPER_NOISE_SEED: u64 = 201_611;
-/// Thruster time constant of the `paper-noise` preset (s): an assumed order of magnitude for a
-/// T200-class rotor's lag (Yoerger, Cooke & Slotine 1990 show the lag, not this number; the T200
-/// datasheet gives none). See docs/MODEL.md.
-pub const PAPER_NOISE_THRUSTER_TAU_S: f64 = 0.2;
+/// Thruster time constant of the `paper-noise` preset (s): the 63 % rise time of the T200 thruster
+/// model K(s) of the BlueROV2 Heavy benchmark (von Benzon et al. 2022, as ported in
+/// ViktorNfa/bluerov2_dynamics), a T200-class figure. See docs/MODEL.md.
+pub const PAPER_NOISE_THRUSTER_TAU_S: f64 = 0.02;
 /// Variants of the paper preset.
 pub const VARIANTS: [&str; 2] = ["text", "authors"];
 
