@@ -738,6 +738,50 @@ mod tests {
         assert!(tail.iter().sum::<f64>() / tail.len() as f64 <= 30.0);
     }
 
+    /// A filter fed one USBL fix sampled at step 50, delivered at `delivered_at`; its estimate and
+    /// covariance at step 90. Linearised once, at step 0, so that both see the same Φ.
+    fn with_one_fix(delivered_at: usize) -> (State, Covariance) {
+        let settings = EkfSettings {
+            linearisation_period_s: 10.0,
+            ..EkfSettings::default()
+        };
+        let mut ekf = Ekf::new(&settings, model(), State::zeros(), 0.01, 20);
+        let fix = Measurement {
+            kind: SensorKind::Usbl,
+            sensor: 0,
+            sampled_step: 50,
+            values: [0.3, -0.2, 0.1],
+            noise_std: [0.1; 3],
+        };
+        for k in 0..90 {
+            if k == delivered_at {
+                ekf.correct(&[fix]);
+            }
+            ekf.predict(&thrust(k));
+        }
+        (*ekf.estimate(), *ekf.covariance())
+    }
+
+    #[test]
+    fn a_late_fix_replayed_matches_the_same_fix_fused_on_time() {
+        let (on_time, p_on_time) = with_one_fix(50);
+        let (late, p_late) = with_one_fix(70);
+        // The replay carries the mean's correction through Φ (first order), the on-time filter
+        // integrates it by RK4: they differ at second order in a ~0.1 m correction.
+        assert!(
+            (on_time - late).amax() < 1e-3,
+            "{}",
+            (on_time - late).amax()
+        );
+        assert!(
+            (on_time - State::zeros()).amax() > 1e-2,
+            "the fix moved the estimate"
+        );
+        // The covariance goes through the same propagations either way.
+        let relative = (p_on_time - p_late).amax() / p_on_time.amax();
+        assert!(relative < 1e-12, "{relative:e}");
+    }
+
     #[test]
     fn bad_settings_name_the_field() {
         let mut s = EkfSettings::default();
