@@ -7,7 +7,7 @@
 //! order), re-applying the samples fused meanwhile. The mean is integrated every plant step; the
 //! covariance only when a sample or the caller needs it, over at most `covariance_period_s` at a
 //! time. Covariance updates are in Joseph form, one scalar channel at a time (the sensor noise is
-//! diagonal), computed on the upper triangle and mirrored, so it stays exactly symmetric (and
+//! diagonal), each term bitwise symmetric in (i, j), so it stays exactly symmetric (and
 //! positive definite).
 
 use std::collections::VecDeque;
@@ -533,17 +533,13 @@ fn update(x: &mut State, p: &mut Covariance, m: &Measurement) {
             *xi += gi * innovation;
         }
         // Joseph form (I − K·e_sᵀ)·P·(I − K·e_sᵀ)ᵀ + r·K·Kᵀ, expanded for a scalar channel:
-        // P − K·P_sᵀ − P_s·Kᵀ + (P_ss + r)·K·Kᵀ, in O(n²): the upper triangle, mirrored, so P
-        // stays exactly symmetric.
+        // P − K·P_sᵀ − P_s·Kᵀ + (P_ss + r)·K·Kᵀ, in O(n²); each term is written so that it is
+        // bitwise the same at (i, j) and (j, i), so P stays exactly symmetric.
         let pm = &mut p.data.0;
-        for j in 0..12 {
-            for i in 0..=j {
-                let v = pm[j][i]
-                    + (innovation_var * gain[i] * gain[j]
-                        - gain[i] * column[j]
-                        - column[i] * gain[j]);
-                pm[j][i] = v;
-                pm[i][j] = v;
+        for (j, p_column) in pm.iter_mut().enumerate() {
+            for (i, v) in p_column.iter_mut().enumerate() {
+                *v += innovation_var * (gain[i] * gain[j])
+                    - (gain[i] * column[j] + column[i] * gain[j]);
             }
         }
     }
@@ -571,11 +567,10 @@ fn propagate_covariance(
             }
         }
     }
+    // GP + (GP)ᵀ is bitwise symmetric (a sum commutes), so P stays exactly symmetric.
     for j in 0..12 {
-        for i in 0..=j {
-            let v = pm[j][i] + (gp[j][i] + gp[i][j]);
-            pm[j][i] = v;
-            pm[i][j] = v;
+        for i in 0..12 {
+            pm[j][i] += gp[j][i] + gp[i][j];
         }
         pm[j][j] += q_diagonal[j];
     }
