@@ -9,6 +9,7 @@
 //! their derivative. Discrete states (a per-call accumulator, an MPC plan) live in the controller.
 
 pub mod adaptive_mpc;
+pub mod external;
 pub mod linear_model;
 pub mod mpc;
 pub mod open_loop;

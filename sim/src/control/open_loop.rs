@@ -66,7 +66,7 @@ impl OpenLoop {
     }
 }
 
-fn voltage_command(thrusters: &Thrusters, voltages: &Vector4<f64>) -> ThrustCommand {
+pub(crate) fn voltage_command(thrusters: &Thrusters, voltages: &Vector4<f64>) -> ThrustCommand {
     {
         let limit = thrusters.params.voltage_limit_v;
         let voltage = voltages.map(|v| v.clamp(-limit, limit));
@@ -81,7 +81,7 @@ fn voltage_command(thrusters: &Thrusters, voltages: &Vector4<f64>) -> ThrustComm
 }
 
 /// Scheduled thrusts clipped to what ±voltage_limit_v gives; the voltage logged is the inverse fit's.
-fn thrust_command(thrusters: &Thrusters, values: &Vector4<f64>) -> ThrustCommand {
+pub(crate) fn thrust_command(thrusters: &Thrusters, values: &Vector4<f64>) -> ThrustCommand {
     let limit = thrusters.params.voltage_limit_v;
     let thrust = Vector4::from_fn(|i, _| {
         let (lo, hi) = (

@@ -8,6 +8,7 @@
 
 use nalgebra::Vector4;
 
+use crate::control::external::ActionKind;
 use crate::control::schedule::ScheduledSignal;
 use crate::control::{ForceTransform, body_force_4dof};
 use crate::experiment::scenario::{ControllerSpec, Scenario};
@@ -111,7 +112,8 @@ impl Default for RunShape {
 impl RunShape {
     pub fn of(scenario: &Scenario) -> Self {
         let thrust_schedule = matches!(&scenario.controller, ControllerSpec::OpenLoop(s)
-            if s.schedule.as_ref().is_some_and(|s| s.signal == ScheduledSignal::Thrust));
+            if s.schedule.as_ref().is_some_and(|s| s.signal == ScheduledSignal::Thrust))
+            || matches!(&scenario.controller, ControllerSpec::External(s) if s.action == ActionKind::Thrust);
         Self {
             estimator: !scenario.estimator.is_none(),
             thrust_from_voltage: scenario.vehicle.thrusters.dynamics.is_none() && !thrust_schedule,
@@ -521,7 +523,8 @@ impl ChannelSet {
                 voltage.iter().map(|v| thrusters.thrust_at(i, *v)).collect()
             }
             Some(Derivation::DesiredThrust)
-                if matches!(scenario.controller, ControllerSpec::OpenLoop(_)) =>
+                if matches!(scenario.controller, ControllerSpec::OpenLoop(_))
+                    || matches!(&scenario.controller, ControllerSpec::External(s) if s.action == ActionKind::Voltage) =>
             {
                 let thrusters = thrusters();
                 let voltage = column(self.name_of(Signal::Voltage, i))?;

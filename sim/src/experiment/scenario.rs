@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::control::adaptive_mpc::AdaptiveMpcSettings;
+use crate::control::external::ExternalSettings;
 use crate::control::mpc::MpcSettings;
 use crate::control::pid::PidSettings;
 use crate::control::sliding_mode::SlidingModeSettings;
@@ -90,6 +91,9 @@ pub enum ControllerSpec {
     Ampc(AdaptiveMpcSettings),
     /// Fixed thruster voltages, no feedback (physics checks, identification experiments).
     OpenLoop(OpenLoopSettings),
+    /// A controller in a client, asked for an action at every control step over the `Cosim`
+    /// stream (issue 17); see [`crate::control::external`].
+    External(ExternalSettings),
 }
 
 /// The control framework of Figure 3 around the controller.
@@ -225,6 +229,7 @@ impl ControllerSpec {
             ControllerSpec::Mpc(_) => "MPC".into(),
             ControllerSpec::Ampc(_) => "AMPC".into(),
             ControllerSpec::OpenLoop(_) => "open loop".into(),
+            ControllerSpec::External(s) => s.name.clone(),
         }
     }
 
@@ -235,6 +240,7 @@ impl ControllerSpec {
             ControllerSpec::Mpc(s) => s.validate(),
             ControllerSpec::Ampc(s) => s.validate(),
             ControllerSpec::OpenLoop(s) => s.validate(),
+            ControllerSpec::External(s) => s.validate(),
         }
     }
 }
@@ -413,6 +419,14 @@ impl Scenario {
     }
 
     fn validate_control(&self) -> Result<(), SpecError> {
+        if matches!(self.controller, ControllerSpec::External(_))
+            && self.control.evaluation == Evaluation::PerStage
+        {
+            return Err(SpecError::new(
+                "control.evaluation",
+                "must be zero_order_hold with an external controller (it answers once per control step)",
+            ));
+        }
         if let Some(period) = self.control.period_s {
             check::positive("control.period_s", period)?;
             let ratio = period / self.simulation.step_s;
@@ -479,6 +493,7 @@ fn within_tagged(scenario: &Value, error: SpecError) -> SpecError {
         "mpc" => variant_error::<MpcSettings>(settings),
         "ampc" => variant_error::<AdaptiveMpcSettings>(settings),
         "open_loop" => variant_error::<OpenLoopSettings>(settings),
+        "external" => variant_error::<ExternalSettings>(settings),
         _ => None,
     };
     inner.map_or(error, |inner| inner.within("controller"))

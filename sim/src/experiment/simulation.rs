@@ -4,6 +4,7 @@
 use nalgebra::{SVector, Vector3, Vector4, Vector6};
 
 use crate::control::adaptive_mpc::AdaptiveMpcController;
+use crate::control::external::External;
 use crate::control::mpc::MpcController;
 use crate::control::open_loop::OpenLoop;
 use crate::control::pid::Pid;
@@ -30,6 +31,9 @@ use crate::plant::thruster_dynamics::ThrusterDynamics;
 use crate::plant::thrusters::{ThrustCommand, Thrusters};
 use crate::reference::{Reference, ReferenceSample};
 use crate::stopwatch::Stopwatch;
+
+mod external_run;
+pub use external_run::{ExternalRun, OBSERVATION_LEN, OBSERVATION_NAMES};
 
 /// Most continuous controller states the integrator carries.
 pub const MAX_CONTROLLER_STATES: usize = 8;
@@ -95,6 +99,12 @@ pub fn run_with(
     should_stop: &mut dyn FnMut(Progress) -> bool,
 ) -> Result<RunResult, SpecError> {
     scenario.validate()?;
+    if matches!(scenario.controller, ControllerSpec::External(_)) {
+        return Err(SpecError::new(
+            "controller",
+            "an external controller runs only with its client attached (the Cosim stream, or ExternalRun)",
+        ));
+    }
     let mut simulation = Simulation::new(scenario)?;
     Ok(simulation.run(should_stop))
 }
@@ -102,6 +112,19 @@ pub fn run_with(
 enum Actuation {
     Feedback(Box<dyn Controller>),
     Voltages(OpenLoop),
+    /// Actions from a client, given step by step through [`ExternalRun`].
+    External(External),
+}
+
+impl Actuation {
+    /// The controller whose continuous states the integrator carries, if any.
+    fn integrated(&self) -> Option<&dyn Controller> {
+        match self {
+            Actuation::Feedback(controller) => Some(controller.as_ref()),
+            Actuation::External(external) => Some(&external.integral),
+            Actuation::Voltages(_) => None,
+        }
+    }
 }
 
 /// What the controller sees of the plant: the truth, or the estimator's estimate.
@@ -200,10 +223,9 @@ impl<'a> Simulation<'a> {
         };
         let actuation =
             build_actuation(&scenario.controller, &context).map_err(|e| e.within("controller"))?;
-        let controller_states = match &actuation {
-            Actuation::Feedback(c) => c.continuous_state_len(),
-            Actuation::Voltages(_) => 0,
-        };
+        let controller_states = actuation
+            .integrated()
+            .map_or(0, |c| c.continuous_state_len());
         if controller_states > MAX_CONTROLLER_STATES {
             return Err(SpecError::new(
                 "controller",
@@ -262,15 +284,7 @@ impl<'a> Simulation<'a> {
         let started = self.stopwatch.seconds();
         let sim = &self.scenario.simulation;
         let (dt, steps) = (sim.step_s, self.scenario.steps());
-        let mut state = Augmented::zeros();
-        if let Some(initial) = &self.scenario.initial_state {
-            state.fixed_rows_mut::<12>(0).copy_from(&initial.state());
-            if !initial.payloads.is_empty() {
-                self.held = initial.payloads.clone();
-                self.rebuild_bodies();
-                self.notify_payload_change(0.0, true);
-            }
-        }
+        let mut state = self.initial_state();
         let mut next_event = 0;
         let mut unstable_onset: Option<f64> = None;
         let mut outcome = Outcome::Completed;
@@ -297,25 +311,63 @@ impl<'a> Simulation<'a> {
             if unstable_onset.is_some() && self.scenario.stability.stop_when_unstable {
                 break;
             }
-            let next_time = (k + 1) as f64 * dt;
-            let event_due = self.event_due(next_event, next_time, dt);
-            let skip_step = event_due && sim.event_handling == EventHandling::Restart;
-            if !skip_step {
-                state = self.integrate(time, dt, &state, &output);
-                self.last_body_force = output.body_force;
-            }
-            self.current_process.advance();
-            self.current = self.current_process.velocity();
-            while self.event_due(next_event, next_time, dt) {
-                self.apply_event(next_event, next_time, &mut state);
-                next_event += 1;
-            }
+            self.advance(k, &mut state, &output, &mut next_event);
             k += 1;
             if !state.iter().all(|v| v.is_finite()) || dynamics_out_of_range(&state) {
                 unstable_onset.get_or_insert(k as f64 * dt);
                 break;
             }
         }
+        self.result(outcome, unstable_onset, started)
+    }
+
+    /// From step `k` to `k + 1`: the plant and controller states integrated (unless a restart
+    /// event skips the step), the current advanced, and the payload events due applied.
+    fn advance(
+        &mut self,
+        k: usize,
+        state: &mut Augmented,
+        output: &LoopOutput,
+        next_event: &mut usize,
+    ) {
+        let sim = &self.scenario.simulation;
+        let dt = sim.step_s;
+        let (time, next_time) = (k as f64 * dt, (k + 1) as f64 * dt);
+        let event_due = self.event_due(*next_event, next_time, dt);
+        let skip_step = event_due && sim.event_handling == EventHandling::Restart;
+        if !skip_step {
+            *state = self.integrate(time, dt, state, output);
+            self.last_body_force = output.body_force;
+        }
+        self.current_process.advance();
+        self.current = self.current_process.velocity();
+        while self.event_due(*next_event, next_time, dt) {
+            self.apply_event(*next_event, next_time, state);
+            *next_event += 1;
+        }
+    }
+
+    /// The state at t = 0, with the payloads held from the start.
+    fn initial_state(&mut self) -> Augmented {
+        let mut state = Augmented::zeros();
+        if let Some(initial) = &self.scenario.initial_state {
+            state.fixed_rows_mut::<12>(0).copy_from(&initial.state());
+            if !initial.payloads.is_empty() {
+                self.held = initial.payloads.clone();
+                self.rebuild_bodies();
+                self.notify_payload_change(0.0, true);
+            }
+        }
+        state
+    }
+
+    /// The run's result once its loop ended with `outcome` (unstable if an onset was seen).
+    fn result(
+        &mut self,
+        mut outcome: Outcome,
+        unstable_onset: Option<f64>,
+        started: f64,
+    ) -> RunResult {
         if let Some(onset) = unstable_onset
             && outcome == Outcome::Completed
         {
@@ -376,6 +428,13 @@ impl<'a> Simulation<'a> {
                 state[12 + i] = 0.0;
             }
             self.held_force = Vector4::zeros();
+        } else if let Actuation::External(_) = &self.actuation
+            && (self.scenario.control.reset_on_payload_event || restart)
+        {
+            // The error integral offered to the client restarts like a PID's integral states.
+            for i in 0..self.controller_states {
+                state[12 + i] = 0.0;
+            }
         }
     }
 
@@ -418,7 +477,12 @@ impl<'a> Simulation<'a> {
     /// estimator fuses what they deliver, the controller acts on its estimate, and the estimator
     /// predicts the next step with the thrust commanded.
     fn major_step(&mut self, k: usize, time: f64, state: &Augmented) -> LoopOutput {
-        let update = k.is_multiple_of(self.period_steps);
+        self.sense(k, state);
+        self.control_step(k, time, state)
+    }
+
+    /// Step `k`'s sensor samples, fused by the estimator (if any) into the controller's view.
+    fn sense(&mut self, k: usize, state: &Augmented) {
         let plant: State = state.fixed_rows::<12>(0).into_owned();
         if !self.sensors.is_empty() {
             self.delivered.clear();
@@ -434,6 +498,12 @@ impl<'a> Simulation<'a> {
             self.estimate = Some(estimate);
             self.estimate_view = Some(ControlView::of(&estimate));
         }
+    }
+
+    /// The controller's part of step `k` (after [`Self::sense`]): the loop evaluated, and the
+    /// estimator's prediction with the thrust commanded.
+    fn control_step(&mut self, k: usize, time: f64, state: &Augmented) -> LoopOutput {
+        let update = k.is_multiple_of(self.period_steps);
         let output = self.evaluate(0, time, state, update);
         if let Some(ekf) = &mut self.estimator {
             ekf.predict(&output.command.thrust);
@@ -479,6 +549,7 @@ impl<'a> Simulation<'a> {
         };
         let force_inertial = match &mut self.actuation {
             Actuation::Voltages(_) => Vector4::zeros(),
+            Actuation::External(external) => external.force_inertial(),
             Actuation::Feedback(controller) if update => {
                 let input = ControlInput {
                     time,
@@ -515,6 +586,11 @@ impl<'a> Simulation<'a> {
         };
         let command = match &self.actuation {
             Actuation::Voltages(open_loop) => open_loop.command_at(&self.thrusters, time),
+            Actuation::External(external) => external.command(
+                &self.thrusters,
+                self.scenario.control.force_transform,
+                &seen.attitude,
+            ),
             Actuation::Feedback(_) => self.thrusters.command(&body_force_4dof(
                 self.scenario.control.force_transform,
                 &seen.attitude,
@@ -567,7 +643,7 @@ impl<'a> Simulation<'a> {
                 self.augmented_derivative(stage, time + offset, x, major, at_this_point)
             }
         });
-        if let Actuation::Feedback(controller) = &self.actuation {
+        if let Some(controller) = self.actuation.integrated() {
             let n = self.controller_states;
             let mut continuous: [f64; MAX_CONTROLLER_STATES] =
                 std::array::from_fn(|i| next[12 + i]);
@@ -614,7 +690,7 @@ impl<'a> Simulation<'a> {
             &attitude,
         );
         d.fixed_rows_mut::<12>(0).copy_from(&plant_rate);
-        if let Actuation::Feedback(controller) = &self.actuation {
+        if let Some(controller) = self.actuation.integrated() {
             let n = self.controller_states;
             if n > 0 {
                 // With an estimator the controller's states integrate what it saw at the step start.
@@ -731,6 +807,7 @@ fn build_actuation(
             Actuation::Feedback(Box::new(AdaptiveMpcController::new(s, context)?))
         }
         ControllerSpec::OpenLoop(s) => Actuation::Voltages(OpenLoop::new(s)),
+        ControllerSpec::External(s) => Actuation::External(External::new(s)),
     })
 }
 
