@@ -1,4 +1,4 @@
-//! Compiles `proto/rovlab/v1/rovlab.proto` with protox (no system `protoc`) and writes the file
+//! Compiles `proto/rovlab/v1/rovlab.proto` and `cosim.proto` with protox (no system `protoc`) and writes the file
 //! descriptor set that server reflection serves. Also records the git commit as the code version.
 
 use std::path::PathBuf;
@@ -10,7 +10,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out_dir = PathBuf::from(std::env::var("OUT_DIR")?);
     let descriptor_path = out_dir.join("rovlab_descriptor.bin");
 
-    let file_descriptors = protox::compile(["rovlab/v1/rovlab.proto"], ["../proto"])?;
+    let file_descriptors = protox::compile(
+        ["rovlab/v1/rovlab.proto", "rovlab/v1/cosim.proto"],
+        ["../proto"],
+    )?;
     std::fs::write(
         &descriptor_path,
         prost::Message::encode_to_vec(&file_descriptors),

@@ -190,6 +190,21 @@ pub struct Config {
     /// Retry-After.
     #[arg(long, env = "ROVLAB_MAX_CONCURRENT_TRACE_READS", default_value_t = 4)]
     pub max_concurrent_trace_reads: usize,
+
+    /// Most external-controller runs (gRPC `Cosim.Control` streams) at once; beyond it a new
+    /// stream is refused with RESOURCE_EXHAUSTED. They simulate on the server's async threads, not
+    /// the worker pool's.
+    #[arg(long, env = "ROVLAB_MAX_EXTERNAL_RUNS", default_value_t = 8)]
+    pub max_external_runs: usize,
+
+    /// Longest wait for an external controller's action (s), and the default; a client may ask
+    /// for less when it opens the stream. An action that does not come in time fails the run.
+    #[arg(
+        long,
+        env = "ROVLAB_EXTERNAL_ACTION_TIMEOUT_SECONDS",
+        default_value_t = 10.0
+    )]
+    pub external_action_timeout_seconds: f64,
 }
 
 /// A configuration value that must not be shown: `Debug` prints `[redacted]`.
@@ -284,6 +299,9 @@ impl Config {
         if self.max_connections == 0 {
             return Err("--max-connections must be at least 1".into());
         }
+        if !(1..=1024).contains(&self.max_external_runs) {
+            return Err("--max-external-runs must be 1 to 1024".into());
+        }
         if self.max_event_streams == 0 {
             return Err("--max-event-streams must be at least 1".into());
         }
@@ -310,8 +328,13 @@ impl Config {
 
     /// Every duration setting with its flag and accepted range (s). The bounds keep each one a
     /// valid `Duration` (and a lease's third a valid timer period) with room to spare.
-    fn durations(&self) -> [(&'static str, f64, DurationRange); 9] {
+    fn durations(&self) -> [(&'static str, f64, DurationRange); 10] {
         [
+            (
+                "external-action-timeout-seconds",
+                self.external_action_timeout_seconds,
+                CONNECTION_TIMEOUT_RANGE,
+            ),
             (
                 "request-body-timeout-seconds",
                 self.request_body_timeout_seconds,
@@ -385,6 +408,10 @@ impl Config {
 
     pub fn header_read_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.header_read_timeout_seconds)
+    }
+
+    pub fn external_action_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.external_action_timeout_seconds)
     }
 
     pub fn request_body_timeout(&self) -> Duration {

@@ -14,7 +14,7 @@ use sqlx::Row;
 
 use crate::clock::{new_id, now_ms};
 use crate::domain::{RunOutcome, RunStatus};
-use crate::store::{DbResult, MetricRow, Store, insert_trace};
+use crate::store::{DbResult, MetricRow, NewRun, Store, controller_key, insert_trace};
 use crate::trace_codec::{self, EncodedTrace};
 
 /// A run held by a worker.
@@ -127,6 +127,61 @@ pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
         duration_s: row.try_get("duration_s")?,
         keep_trace: row.try_get("keep_trace")?,
     }))
+}
+
+/// Inserts a run already claimed, for a controller that is not in a worker's hands but in a
+/// client's (an external run over `Cosim.Control`): it starts `running` with a fresh claim and
+/// lease, attempt 1, so no worker takes it; from then on it is renewed and finished like any
+/// claim ([`renew`], [`finish`]). Should its server die, the lease expires and a worker fails it.
+pub async fn insert_running(
+    store: &Store,
+    run: &NewRun,
+    client: Option<&str>,
+    lease: Duration,
+) -> DbResult<Claim> {
+    let token = new_id("claim");
+    let now = now_ms();
+    let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    let seq: i64 = sqlx::query_scalar(
+        "INSERT INTO runs (id, label, name, tags_json, controller, controller_key, scenario_json, \
+         scenario_hash, code_version, duration_s, created_ms, client, keep_trace, status, claim_token, \
+         lease_expires_ms, attempts, started_ms, progress) \
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, 1, ?, 0) RETURNING seq",
+    )
+    .bind(&run.id)
+    .bind(&run.label)
+    .bind(&run.name)
+    .bind(serde_json::to_string(&run.tags).unwrap_or_else(|_| "[]".into()))
+    .bind(&run.controller)
+    .bind(controller_key(&run.controller))
+    .bind(&run.scenario_json)
+    .bind(&run.scenario_hash)
+    .bind(&run.code_version)
+    .bind(run.duration_s)
+    .bind(now)
+    .bind(client)
+    .bind(run.keep_trace)
+    .bind(&token)
+    .bind(lease_end(lease))
+    .bind(now)
+    .fetch_one(&mut *tx)
+    .await?;
+    for tag in &run.tags {
+        sqlx::query("INSERT OR IGNORE INTO run_tags (run_seq, tag) VALUES (?, ?)")
+            .bind(seq)
+            .bind(tag)
+            .execute(&mut *tx)
+            .await?;
+    }
+    tx.commit().await?;
+    Ok(Claim {
+        run_id: run.id.clone(),
+        token,
+        attempt: 1,
+        scenario_json: run.scenario_json.clone(),
+        duration_s: run.duration_s,
+        keep_trace: run.keep_trace,
+    })
 }
 
 /// Extends the lease of a claim and records its progress; tells whether cancellation was asked.

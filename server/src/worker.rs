@@ -16,6 +16,7 @@ use tokio::task::JoinError;
 use tracing::{Instrument, info, info_span, warn};
 
 use rovlab_sim::experiment::channels::ChannelSet;
+use rovlab_sim::experiment::scenario::ControllerSpec;
 use rovlab_sim::experiment::trace::Trace;
 use rovlab_sim::{Outcome, RunResult, Scenario, parse_scenario};
 
@@ -176,10 +177,10 @@ fn spawn_simulation(
 }
 
 /// What the stored result needs beside the simulation's output.
-struct Encoding {
-    duration_s: f64,
+pub(crate) struct Encoding {
+    pub(crate) duration_s: f64,
     /// Encode the trace (false: metrics and series only).
-    keep_trace: bool,
+    pub(crate) keep_trace: bool,
 }
 
 /// Simulates a stored scenario, publishing progress and stopping when `control` says so, then
@@ -195,6 +196,11 @@ fn simulate(
     let started = Instant::now();
     let scenario = parse_scenario(scenario_json);
     let result = match &scenario {
+        Ok(scenario) if matches!(scenario.controller, ControllerSpec::External(_)) => Err(
+            "its external controller's stream was lost (the server stopped during the run); \
+             an external run cannot be resumed"
+                .to_string(),
+        ),
         Ok(scenario) => {
             let mut stop = progress_reporter(control, events, run_id, started, time_limit);
             rovlab_sim::run_with(scenario, &mut stop)
@@ -361,7 +367,7 @@ fn panic_message(join_error: JoinError) -> String {
 /// and renewing the lease meanwhile when the store allows; the attempt is not spent. At the end
 /// of the lease the result is given up and the run noted, so the reaper re-queues it without
 /// counting the attempt. The cause shows in the run's `error` while it lasts.
-async fn store_until_lease_ends(
+pub(crate) async fn store_until_lease_ends(
     context: &WorkerContext,
     claim: &Claim,
     finished: &FinishedRun,
@@ -439,7 +445,7 @@ fn lower_thread_priority() {
 #[cfg(target_os = "linux")]
 const SIMULATION_NICE: libc::c_int = 10;
 
-fn failed(error: String, wall_time: Duration) -> FinishedRun {
+pub(crate) fn failed(error: String, wall_time: Duration) -> FinishedRun {
     FinishedRun {
         status: RunStatus::Failed,
         outcome: None,
@@ -465,7 +471,7 @@ pub(crate) fn derivable_channels(scenario: &Scenario, trace: &Trace) -> Vec<Stri
 }
 
 /// The stored form of a result: status, outcome, metric rows, the encoded trace and series.
-fn encode_result(
+pub(crate) fn encode_result(
     scenario: &Scenario,
     result: &RunResult,
     stop: Option<StopReason>,

@@ -188,6 +188,10 @@ pub fn classify(method: &Method, path: &str) -> Access {
             Access::Read
         };
     }
+    // An external controller's stream stores a run: a write.
+    if path.starts_with("/rovlab.v1.Cosim/") {
+        return Access::Write;
+    }
     if path.starts_with("/grpc.") {
         return Access::Open;
     }

@@ -51,7 +51,8 @@ impl ApiError {
             ServiceError::Forbidden { .. } => StatusCode::FORBIDDEN,
             ServiceError::Unavailable
             | ServiceError::StorageUnavailable { .. }
-            | ServiceError::TooManyStreams { .. } => StatusCode::SERVICE_UNAVAILABLE,
+            | ServiceError::TooManyStreams { .. }
+            | ServiceError::TooManyExternalRuns { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -71,6 +72,7 @@ impl ApiError {
             ServiceError::Unauthenticated { .. } => "unauthenticated",
             ServiceError::Forbidden { .. } => "forbidden",
             ServiceError::TooManyStreams { .. } => "too-many-event-streams",
+            ServiceError::TooManyExternalRuns { .. } => "too-many-external-runs",
             ServiceError::Unavailable => "shutting-down",
             ServiceError::StorageUnavailable { .. } => "storage-unavailable",
             ServiceError::Internal(_) => "internal",
@@ -131,7 +133,8 @@ pub fn to_status(error: ServiceError) -> tonic::Status {
         ServiceError::QueueFull { .. }
         | ServiceError::ClientQuota { .. }
         | ServiceError::RateLimited { .. }
-        | ServiceError::TooManyStreams { .. } => Code::ResourceExhausted,
+        | ServiceError::TooManyStreams { .. }
+        | ServiceError::TooManyExternalRuns { .. } => Code::ResourceExhausted,
         ServiceError::Busy { .. } => Code::Unavailable,
         ServiceError::Unauthenticated { .. } => Code::Unauthenticated,
         ServiceError::Forbidden { .. } => Code::PermissionDenied,

@@ -1,6 +1,7 @@
 //! The two faces of the service: REST (axum) and gRPC (tonic), one router on one port.
 
 pub mod auth;
+pub mod cosim;
 pub mod dashboard;
 pub mod edits;
 pub mod error;
@@ -53,6 +54,7 @@ pub async fn grpc_services(service: Service) -> anyhow::Result<GrpcServices> {
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
     let mut router = Router::new();
+    router = route_grpc(router, cosim::CosimApi::server(service.clone()));
     router = route_grpc(router, grpc::GrpcApi::server(service));
     router = route_grpc(router, health_service);
     router = route_grpc(router, reflection().build_v1()?);

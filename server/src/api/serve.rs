@@ -64,6 +64,11 @@ impl ConnectionLimits {
     }
 }
 
+/// Paths whose request body is a long stream of messages (`rovlab.v1.Cosim`).
+const COSIM_PREFIX: &str = "/rovlab.v1.Cosim/";
+/// Their body deadline: a week, the longest run's wall-time limit.
+const STREAMED_BODY_TIMEOUT: Duration = Duration::from_secs(7 * 24 * 3600);
+
 /// First and longest wait after a failed `accept`.
 const ACCEPT_BACKOFF: (Duration, Duration) = (Duration::from_millis(5), Duration::from_secs(1));
 
@@ -111,6 +116,13 @@ pub async fn serve(
             move |mut request: hyper::Request<hyper::body::Incoming>| {
                 let in_flight = activity.begin();
                 request.extensions_mut().insert(ConnectInfo(peer));
+                // An external controller's request body lasts as long as its run: each of its
+                // messages has the action timeout instead.
+                let body_timeout = if request.uri().path().starts_with(COSIM_PREFIX) {
+                    STREAMED_BODY_TIMEOUT
+                } else {
+                    body_timeout
+                };
                 let request = request.map(|body| Body::new(BodyDeadline::new(body, body_timeout)));
                 let response = router.clone().oneshot(request);
                 async move {

@@ -47,6 +47,9 @@ pub enum ServiceError {
     /// REST 503 with Retry-After, gRPC RESOURCE_EXHAUSTED.
     #[error("{limit} event streams are open, the most this server serves; retry later")]
     TooManyStreams { limit: usize },
+    /// Every external-controller slot (`--max-external-runs`) is taken. gRPC RESOURCE_EXHAUSTED.
+    #[error("{limit} external-controller runs are running, the most this server runs; retry later")]
+    TooManyExternalRuns { limit: usize },
     /// Shutting down. REST 503, gRPC UNAVAILABLE.
     #[error("the server is shutting down")]
     Unavailable,

@@ -9,6 +9,7 @@ mod edits;
 mod error;
 pub mod events;
 mod experiments;
+pub mod external;
 mod limits;
 mod monte_carlo;
 pub mod request;
@@ -76,6 +77,8 @@ struct Inner {
     trace_reads: Arc<tokio::sync::Semaphore>,
     /// Slots of open watch streams (SSE and gRPC WatchRun share `--max-event-streams`).
     watch_slots: Arc<Semaphore>,
+    /// Slots of external-controller runs (`--max-external-runs`).
+    external_slots: Arc<Semaphore>,
 }
 
 fn page_token(seq: i64) -> String {
@@ -130,6 +133,7 @@ impl Service {
                     config.max_concurrent_trace_reads.max(1),
                 )),
                 watch_slots,
+                external_slots: Arc::new(Semaphore::new(config.max_external_runs)),
                 config,
             }),
         }

@@ -126,7 +126,7 @@ pub struct ResolvedRun {
 }
 
 impl ResolvedRun {
-    fn new(label: Option<String>, scenario: Scenario) -> Self {
+    pub(crate) fn new(label: Option<String>, scenario: Scenario) -> Self {
         let scenario_json =
             serde_json::to_string(&scenario.to_value()).expect("a scenario serialises");
         let scenario_hash = sha256_hex(scenario_json.as_bytes());
