@@ -1,5 +1,5 @@
 """Builds the gRPC stubs of the rovlab service into the package (`rovlab.v1.rovlab_pb2`,
-`rovlab.v1.rovlab_pb2_grpc`) from the repository's proto/ at install time, so the stubs are always
+`rovlab.v1.rovlab_pb2_grpc`, and `rovlab.v1.cosim_pb2*` of the external-controller stream) from the repository's proto/ at install time, so the stubs are always
 the server's current API and match the installed protobuf/grpcio (never committed, never stale).
 
 The proto is looked up at ../../proto (a checkout: `pip install ./clients/python`) or at
@@ -42,6 +42,7 @@ class BuildWithStubs(build_py):
             f"--pyi_out={out}",
             f"--grpc_python_out={out}",
             str(protos / "rovlab" / "v1" / "rovlab.proto"),
+            str(protos / "rovlab" / "v1" / "cosim.proto"),
         ])
         if code != 0:
             raise SystemExit("rovlab: protoc failed")

@@ -11,5 +11,6 @@ the repository's proto/ when the package is installed).
 """
 
 from .client import Client, Progress, RovlabError, Submitted
+from .external import ExternalRun, Observation, run_external
 
-__all__ = ["Client", "Progress", "RovlabError", "Submitted"]
+__all__ = ["Client", "ExternalRun", "Observation", "Progress", "RovlabError", "Submitted", "run_external"]

@@ -105,6 +105,7 @@ impl ControllerLink for GrpcLink {
             Ok(Some(request)) => Some(Ok(match request.message {
                 Some(In::Action(action)) => FromClient::Action(action.values),
                 Some(In::Cancel(_)) => FromClient::Cancel,
+                Some(In::Fail(fail)) => FromClient::Failed(fail.reason),
                 Some(In::Start(_)) => FromClient::Unexpected("a second start".into()),
                 None => FromClient::Unexpected("an empty message".into()),
             })),

@@ -25,6 +25,9 @@ use crate::worker::{self, Encoding, WorkerContext};
 /// How often a run waiting on its client looks at cancellation, progress and its lease.
 const HOUSEKEEPING: Duration = Duration::from_millis(100);
 
+/// Longest reason a client's `Fail` may store (characters).
+const MAX_REASON_CHARS: usize = 1000;
+
 /// What the client asks for when it opens the stream.
 #[derive(Debug, Clone, Default)]
 pub struct ExternalStart {
@@ -65,6 +68,8 @@ pub struct ExternalFinished {
 pub enum FromClient {
     Action(Vec<f64>),
     Cancel,
+    /// The client's controller broke, for this reason.
+    Failed(String),
     /// Something that is not an action or a cancellation (a second start, an empty message).
     Unexpected(String),
 }
@@ -394,6 +399,12 @@ impl ExternalSession {
                     )));
                 }
                 Some(Ok(FromClient::Cancel)) => return Some(Interruption::Cancelled),
+                Some(Ok(FromClient::Failed(reason))) => {
+                    let reason: String = reason.chars().take(MAX_REASON_CHARS).collect();
+                    return Some(Interruption::Failed(format!(
+                        "the client's controller failed at simulated t = {time_s:.2} s: {reason}"
+                    )));
+                }
                 Some(Ok(FromClient::Unexpected(what))) => {
                     return Some(Interruption::Failed(format!(
                         "the client sent {what} at simulated t = {time_s:.2} s instead of an action"
