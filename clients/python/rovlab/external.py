@@ -237,9 +237,18 @@ class _Stream:
         return message.finished
 
     async def write(self, request) -> None:
-        await self.call.write(request)
+        """Sends a message; if the server has ended the call already (it failed the run: a late
+        action), the next `read` returns its `Finished` instead."""
+        try:
+            await self.call.write(request)
+        except (grpc.RpcError, asyncio.InvalidStateError):
+            pass
 
     async def close(self) -> None:
+        try:
+            await self.call.done_writing()
+        except (grpc.RpcError, asyncio.InvalidStateError):
+            pass
         self.call.cancel()
         await self.channel.close()
 

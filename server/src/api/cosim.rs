@@ -192,13 +192,18 @@ impl pb::cosim_server::Cosim for CosimApi {
         let (outbound, receiver) = mpsc::channel(OUTBOUND_BUFFER);
         let started = started_pb(session.started.clone());
         let _ = outbound.send(Ok(started)).await;
+        let grace = session.started.action_timeout;
         tokio::spawn(async move {
-            let link = GrpcLink {
+            let mut link = GrpcLink {
                 inbound,
                 outbound: outbound.clone(),
             };
-            let finished = session.run(link).await;
+            let finished = session.run(&mut link).await;
             let _ = outbound.send(Ok(finished_pb(finished))).await;
+            // A client still writing (a late action) would see its call fail before it reads
+            // `Finished`: keep reading until it closes its side, for at most an action timeout.
+            let drain = async { while let Some(Ok(_)) = link.receive().await {} };
+            let _ = tokio::time::timeout(grace, drain).await;
         });
         Ok(Response::new(ReceiverStream::new(receiver)))
     }

@@ -245,14 +245,14 @@ impl ExternalSession {
     }
 
     /// Drives the run over `link` to its end, stores it, and says how it ended.
-    pub async fn run(self, mut link: impl ControllerLink) -> ExternalFinished {
+    pub async fn run(self, link: &mut impl ControllerLink) -> ExternalFinished {
         let context = self.service.worker_context();
         let begun = Instant::now();
         let mut lease_until = begun + context.lease;
         let scenario = self.scenario.clone();
         let mut run = ExternalRun::new(&scenario).expect("validated when the run was opened");
         let interruption = self
-            .step_until_end(&mut run, &mut link, &context, &mut lease_until, begun)
+            .step_until_end(&mut run, link, &context, &mut lease_until, begun)
             .await;
         let wall_time = begun.elapsed();
         let time_s = run.progress().sim_time_s;
