@@ -350,6 +350,10 @@ mod tests {
     #[test]
     fn writes_reads_and_open_routes_are_told_apart() {
         assert_eq!(classify(&Method::POST, "/v1/runs"), Access::Write);
+        assert_eq!(
+            classify(&Method::POST, "/rovlab.v1.Cosim/Control"),
+            Access::Write
+        );
         assert_eq!(classify(&Method::GET, "/v1/runs"), Access::Read);
         assert_eq!(classify(&Method::GET, "/metrics"), Access::Read);
         assert_eq!(classify(&Method::GET, "/healthz"), Access::Open);
