@@ -355,9 +355,8 @@ impl ExternalSession {
             if let Some(reason) = self.control.stop_reason() {
                 return Some(Interruption::Stop(reason));
             }
-            let Some(observation) = run.observation() else {
-                return None;
-            };
+            // No observation: the run has ended, uninterrupted.
+            let observation = run.observation()?;
             let time_s = observation[0];
             if !link.observe(observation).await {
                 return Some(Interruption::Failed(format!(
