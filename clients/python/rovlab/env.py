@@ -113,7 +113,7 @@ class RovlabEnv(gym.Env):
             request["overrides"] = overrides
         start = _start_message(request, self.name, self.version, self.action_kind, self.action_timeout_s)
         self._stream = _wait(_open(self.url, self.token, start))
-        self.observation_names = list(self._stream.layout.names)
+        self.observation_names = list(Observation.names)
         self.run_id = self._stream.started.run_id
         scenario = json.loads(self._stream.started.scenario_json)
         self._duration_s = float(scenario["simulation"]["duration_s"])

@@ -39,36 +39,45 @@ ACTION_KINDS = {
     "voltage": pb.ACTION_KIND_VOLTAGE,
 }
 
-# Name → slice of the observation, for the named groups of `Observation`.
-_GROUPS = {
-    "pose": ("x", 6),
-    "velocity": ("u", 6),
-    "reference": ("ref_x", 4),
-    "reference_rate": ("ref_rate_x", 4),
-    "reference_accel": ("ref_accel_x", 4),
-    "error": ("error_x", 4),
-    "error_rate": ("error_rate_x", 4),
-    "error_integral": ("error_integral_x", 4),
-    "thrust": ("thrust_1", 4),
-}
+#: The observation's values, in order (the server's `OBSERVATION_NAMES`).
+OBSERVATION_NAMES = (
+    "time", "x", "y", "z", "roll", "pitch", "yaw", "u", "v", "w", "p", "q", "r",
+    "ref_x", "ref_y", "ref_z", "ref_psi", "ref_rate_x", "ref_rate_y", "ref_rate_z", "ref_rate_psi",
+    "ref_accel_x", "ref_accel_y", "ref_accel_z", "ref_accel_psi",
+    "error_x", "error_y", "error_z", "error_psi", "error_rate_x", "error_rate_y", "error_rate_z",
+    "error_rate_psi", "error_integral_x", "error_integral_y", "error_integral_z", "error_integral_psi",
+    "payloads_held", "thrust_1", "thrust_2", "thrust_3", "thrust_4",
+)
+_INDEX = {name: i for i, name in enumerate(OBSERVATION_NAMES)}
+
+
+def _view(start: int, length: int, doc: str) -> property:
+    return property(lambda self: self.values[start:start + length], doc=doc)
 
 
 class Observation:
-    """One control step as the server sends it: `values` (the raw floats, in `names` order) and
-    named views: `time`, `pose` (η = x y z φ θ ψ), `velocity` (ν), `reference`, `reference_rate`,
-    `reference_accel` (over x y z ψ), `error` (η̃, eq. (20a)), `error_rate` (eq. (20b)),
-    `error_integral` (∫η̃ dt, integrated with the plant), `payloads_held`, `thrust` (what the
-    thrusters gave over the previous step). `o["error_x"]` reads one value by name."""
+    """One control step as the server sends it: `values` (a list of floats in
+    `OBSERVATION_NAMES` order) and named views: `time`, `pose` (η = x y z φ θ ψ), `velocity` (ν),
+    `reference`, `reference_rate`, `reference_accel` (over x y z ψ), `error` (η̃, eq. (20a)),
+    `error_rate` (eq. (20b)), `error_integral` (∫η̃ dt, integrated with the plant),
+    `payloads_held`, `thrust` (what the thrusters gave over the previous step). `o["error_x"]`
+    reads one value by name. The pose, velocity and errors are the EKF's estimate when one runs."""
 
-    __slots__ = ("values", "_layout")
+    __slots__ = ("values",)
+    names = OBSERVATION_NAMES
 
-    def __init__(self, values: Sequence[float], layout: "_Layout"):
+    def __init__(self, values: Sequence[float]):
         self.values = values
-        self._layout = layout
 
-    @property
-    def names(self) -> list[str]:
-        return self._layout.names
+    pose = _view(1, 6, "η = [x y z φ θ ψ] (m, rad)")
+    velocity = _view(7, 6, "ν = [u v w p q r] (m/s, rad/s)")
+    reference = _view(13, 4, "η_t over x y z ψ")
+    reference_rate = _view(17, 4, "η̇_t")
+    reference_accel = _view(21, 4, "η̈_t")
+    error = _view(25, 4, "η̃ = η_t − η, eq. (20a)")
+    error_rate = _view(29, 4, "η̃̇, eq. (20b)")
+    error_integral = _view(33, 4, "∫η̃ dt")
+    thrust = _view(38, 4, "thrust per thruster over the previous step (N)")
 
     @property
     def time(self) -> float:
@@ -76,34 +85,21 @@ class Observation:
 
     @property
     def payloads_held(self) -> int:
-        return int(self.values[self._layout.index["payloads_held"]])
+        return int(self.values[37])
 
     def __getitem__(self, key: Union[int, str]) -> float:
-        if isinstance(key, str):
-            return self.values[self._layout.index[key]]
-        return self.values[key]
-
-    def __getattr__(self, name: str):
-        group = _GROUPS.get(name)
-        if group is None:
-            raise AttributeError(name)
-        start = self._layout.index[group[0]]
-        return self.values[start:start + group[1]]
+        return self.values[_INDEX[key] if isinstance(key, str) else key]
 
     def __len__(self) -> int:
         return len(self.values)
 
     def __repr__(self) -> str:
-        return f"Observation(time={self.time}, error={list(self.error)})"
+        return f"Observation(time={self.time}, error={self.error})"
 
 
-class _Layout:
-    def __init__(self, names: Sequence[str]):
-        self.names = list(names)
-        self.index = {name: i for i, name in enumerate(self.names)}
-        missing = [first for first, _ in _GROUPS.values() if first not in self.index]
-        if missing or "payloads_held" not in self.index:
-            raise RovlabExternalError(f"the server's observations lack {missing}: upgrade the package")
+def _check_layout(names: Sequence[str]) -> None:
+    if tuple(names) != OBSERVATION_NAMES:
+        raise RovlabExternalError("the server's observations are laid out differently: upgrade the rovlab package")
 
 
 class RovlabExternalError(Exception):
@@ -204,7 +200,6 @@ class _Stream:
                         if tls else grpc.aio.insecure_channel(target, options=options))
         metadata = [("authorization", f"Bearer {token}")] if token else None
         self.call = pb_grpc.CosimStub(self.channel).Control(metadata=metadata)
-        self.layout: Optional[_Layout] = None
         self.started = None
 
     async def open(self, start) -> None:
@@ -218,7 +213,7 @@ class _Stream:
         if message.WhichOneof("message") != "started":
             raise RovlabExternalError("the server did not start the run")
         self.started = message.started
-        self.layout = _Layout(message.started.observation_names)
+        _check_layout(message.started.observation_names)
 
     async def _status_text(self) -> str:
         code = await self.call.code()
@@ -233,7 +228,7 @@ class _Stream:
         if message is grpc.aio.EOF:
             raise RovlabExternalError(f"the stream ended without a result ({await self._status_text()})")
         if message.WhichOneof("message") == "observation":
-            return Observation(message.observation.values, self.layout)
+            return Observation(list(message.observation.values))
         return message.finished
 
     async def write(self, request) -> None:
