@@ -341,6 +341,7 @@ async fn health_and_reflection_list_the_service() {
         names.contains(&"grpc.health.v1.Health".to_string()),
         "{names:?}"
     );
+    assert!(names.contains(&"rovlab.v1.Cosim".to_string()), "{names:?}");
     app.stop().await;
 }
 
