@@ -10,6 +10,7 @@ mod error;
 pub mod events;
 mod experiments;
 pub mod export;
+pub mod external;
 mod limits;
 pub mod metric_columns;
 mod monte_carlo;
@@ -80,6 +81,8 @@ struct Inner {
     trace_reads: Arc<tokio::sync::Semaphore>,
     /// Slots of open watch streams (SSE and gRPC WatchRun share `--max-event-streams`).
     watch_slots: Arc<Semaphore>,
+    /// Slots of external-controller runs (`--max-external-runs`).
+    external_slots: Arc<Semaphore>,
 }
 
 fn page_token(seq: i64) -> String {
@@ -134,6 +137,7 @@ impl Service {
                     config.max_concurrent_trace_reads.max(1),
                 )),
                 watch_slots,
+                external_slots: Arc::new(Semaphore::new(config.max_external_runs)),
                 config,
             }),
         }
