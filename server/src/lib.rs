@@ -12,6 +12,7 @@ pub mod config;
 pub mod domain;
 pub mod fixtures;
 pub mod queue;
+pub mod result_writer;
 pub mod run_control;
 pub mod scenario_patch;
 pub mod service;

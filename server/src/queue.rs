@@ -13,8 +13,10 @@ use std::time::Duration;
 use sqlx::Row;
 
 use crate::clock::{new_id, now_ms};
-use crate::domain::{RunOutcome, RunStatus};
-use crate::store::{DbResult, MetricRow, Store, insert_trace};
+use crate::domain::{RunOutcome, RunStatus, TraceRetention};
+use crate::store::{
+    DbResult, MetricRow, NewRun, Store, controller_key, insert_trace, trace_retention,
+};
 use crate::trace_codec::{self, EncodedTrace};
 
 /// A run held by a worker.
@@ -25,8 +27,8 @@ pub struct Claim {
     pub attempt: i64,
     pub scenario_json: String,
     pub duration_s: f64,
-    /// Store the trace with the result (false: metrics only).
-    pub keep_trace: bool,
+    /// How much of the trace to store with the result.
+    pub trace: TraceRetention,
 }
 
 /// A series reported with a run, encoded like trace chunks.
@@ -49,6 +51,8 @@ pub struct FinishedRun {
     pub progress: f64,
     pub metrics: Vec<MetricRow>,
     pub trace: Option<EncodedTrace>,
+    /// Every how many rows of the simulation one was kept in `trace` (1: all).
+    pub trace_decimation: u32,
     pub series: Vec<EncodedSeries>,
 }
 
@@ -82,17 +86,30 @@ fn lease_end(lease: Duration) -> i64 {
 
 /// Claims the oldest queued run, if any.
 pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
+    claim_beyond(store, lease, 0).await
+}
+
+/// Claims the oldest queued run when more than `keep_queued` runs are queued (so a busy worker
+/// taking its next run ahead leaves the last ones to idle workers).
+pub async fn claim_beyond(
+    store: &Store,
+    lease: Duration,
+    keep_queued: usize,
+) -> DbResult<Option<Claim>> {
     let token = new_id("claim");
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let row = sqlx::query(
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
          started_ms = ?, progress = 0 \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
-         RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace",
+         AND (SELECT COUNT(*) FROM (SELECT 1 FROM runs WHERE status = 'queued' LIMIT ?)) > ? \
+         RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace, trace_decimate",
     )
     .bind(&token)
     .bind(lease_end(lease))
     .bind(now_ms())
+    .bind(keep_queued as i64 + 1)
+    .bind(keep_queued as i64)
     .fetch_optional(&mut *tx)
     .await?;
     let Some(row) = row else {
@@ -125,8 +142,64 @@ pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
         attempt: row.try_get("attempts")?,
         scenario_json,
         duration_s: row.try_get("duration_s")?,
-        keep_trace: row.try_get("keep_trace")?,
+        trace: trace_retention(row.try_get("keep_trace")?, row.try_get("trace_decimate")?),
     }))
+}
+
+/// Inserts a run already claimed, for a controller that is not in a worker's hands but in a
+/// client's (an external run over `Cosim.Control`): it starts `running` with a fresh claim and
+/// lease, attempt 1, so no worker takes it; from then on it is renewed and finished like any
+/// claim ([`renew`], [`finish`]). Should its server die, the lease expires and a worker fails it.
+pub async fn insert_running(
+    store: &Store,
+    run: &NewRun,
+    client: Option<&str>,
+    lease: Duration,
+) -> DbResult<Claim> {
+    let token = new_id("claim");
+    let now = now_ms();
+    let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    let seq: i64 = sqlx::query_scalar(
+        "INSERT INTO runs (id, label, name, tags_json, controller, controller_key, scenario_json, \
+         scenario_hash, code_version, duration_s, created_ms, client, keep_trace, trace_decimate, status, \
+         claim_token, lease_expires_ms, attempts, started_ms, progress) \
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, 1, ?, 0) RETURNING seq",
+    )
+    .bind(&run.id)
+    .bind(&run.label)
+    .bind(&run.name)
+    .bind(serde_json::to_string(&run.tags).unwrap_or_else(|_| "[]".into()))
+    .bind(&run.controller)
+    .bind(controller_key(&run.controller))
+    .bind(&run.scenario_json)
+    .bind(&run.scenario_hash)
+    .bind(&run.code_version)
+    .bind(run.duration_s)
+    .bind(now)
+    .bind(client)
+    .bind(run.trace.stride().is_some())
+    .bind(i64::from(run.trace.stride().unwrap_or(1)))
+    .bind(&token)
+    .bind(lease_end(lease))
+    .bind(now)
+    .fetch_one(&mut *tx)
+    .await?;
+    for tag in &run.tags {
+        sqlx::query("INSERT OR IGNORE INTO run_tags (run_seq, tag) VALUES (?, ?)")
+            .bind(seq)
+            .bind(tag)
+            .execute(&mut *tx)
+            .await?;
+    }
+    tx.commit().await?;
+    Ok(Claim {
+        run_id: run.id.clone(),
+        token,
+        attempt: 1,
+        scenario_json: run.scenario_json.clone(),
+        duration_s: run.duration_s,
+        trace: run.trace,
+    })
 }
 
 /// Extends the lease of a claim and records its progress; tells whether cancellation was asked.
@@ -159,7 +232,28 @@ pub async fn renew(
 /// Ends a claimed run and stores its results, all in one transaction. Returns false (storing
 /// nothing) when the claim is no longer current.
 pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbResult<bool> {
+    Ok(finish_many(store, &[(claim, finished)]).await?[0])
+}
+
+/// Ends several claimed runs and stores their results in one transaction (a group commit: one
+/// `BEGIN IMMEDIATE` and one WAL commit for all). Per run, true when stored; false (nothing
+/// written for it) when its claim is no longer current. An error stores none of them.
+pub async fn finish_many(store: &Store, results: &[(&Claim, &FinishedRun)]) -> DbResult<Vec<bool>> {
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    let mut stored = Vec::with_capacity(results.len());
+    for (claim, finished) in results {
+        stored.push(write_finished(&mut tx, claim, finished).await?);
+    }
+    tx.commit().await?;
+    Ok(stored)
+}
+
+/// Ends one run inside the caller's transaction, when `claim` still holds it.
+async fn write_finished(
+    tx: &mut sqlx::SqliteConnection,
+    claim: &Claim,
+    finished: &FinishedRun,
+) -> DbResult<bool> {
     let updated = sqlx::query(
         "UPDATE runs SET status = ?, outcome = ?, outcome_time_s = ?, error = ?, wall_time_s = ?, progress = ?, \
          finished_ms = ?, claim_token = NULL, lease_expires_ms = NULL \
@@ -178,7 +272,6 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
     .await?
     .rows_affected();
     if updated != 1 {
-        tx.rollback().await?;
         return Ok(false);
     }
     // One multi-row INSERT per 200 metrics: the writer connection is shared by every submission.
@@ -195,7 +288,14 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
         insert.build().execute(&mut *tx).await?;
     }
     if let Some(trace) = &finished.trace {
-        insert_trace(&mut tx, &claim.run_id, trace, trace_codec::ENCODING).await?;
+        insert_trace(
+            &mut *tx,
+            &claim.run_id,
+            trace,
+            trace_codec::ENCODING,
+            finished.trace_decimation,
+        )
+        .await?;
     }
     for series in &finished.series {
         sqlx::query(
@@ -209,7 +309,6 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
         .execute(&mut *tx)
         .await?;
     }
-    tx.commit().await?;
     Ok(true)
 }
 

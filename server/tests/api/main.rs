@@ -15,6 +15,8 @@ mod hostile;
 mod monte_carlo;
 mod queries;
 mod reads;
+mod retention;
 mod runs;
 mod series;
+mod space;
 mod validation;

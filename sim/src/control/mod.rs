@@ -10,6 +10,7 @@
 
 pub mod adaptive_mpc;
 pub mod allocation;
+pub mod external;
 pub mod linear_model;
 pub mod mpc;
 pub mod open_loop;

@@ -74,7 +74,7 @@ fn pad(values: &Vector4<f64>) -> ThrustVector {
     ThrustVector::from_fn(|i, _| if i < 4 { values[i] } else { 0.0 })
 }
 
-fn voltage_command(thrusters: &Thrusters, voltages: &ThrustVector) -> ThrustCommand {
+pub(crate) fn voltage_command(thrusters: &Thrusters, voltages: &ThrustVector) -> ThrustCommand {
     let n = thrusters.count();
     let limit = thrusters.params.voltage_limit_v;
     let voltage = ThrustVector::from_fn(|i, _| {
@@ -101,7 +101,7 @@ fn voltage_command(thrusters: &Thrusters, voltages: &ThrustVector) -> ThrustComm
 }
 
 /// Scheduled thrusts clipped to what ±voltage_limit_v gives; the voltage logged is the inverse fit's.
-fn thrust_command(thrusters: &Thrusters, values: &ThrustVector) -> ThrustCommand {
+pub(crate) fn thrust_command(thrusters: &Thrusters, values: &ThrustVector) -> ThrustCommand {
     let n = thrusters.count();
     let limit = thrusters.params.voltage_limit_v;
     let thrust = ThrustVector::from_fn(|i, _| {

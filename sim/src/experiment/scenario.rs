@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::control::adaptive_mpc::AdaptiveMpcSettings;
+use crate::control::external::ExternalSettings;
 use crate::control::mpc::MpcSettings;
 use crate::control::pid::PidSettings;
 use crate::control::sliding_mode::SlidingModeSettings;
@@ -92,6 +93,9 @@ pub enum ControllerSpec {
     Ampc(AdaptiveMpcSettings),
     /// Fixed thruster voltages, no feedback (physics checks, identification experiments).
     OpenLoop(OpenLoopSettings),
+    /// A controller in a client, asked for an action at every control step over the `Cosim`
+    /// stream (issue 17); see [`crate::control::external`].
+    External(ExternalSettings),
 }
 
 /// The control framework of Figure 3 around the controller.
@@ -241,6 +245,7 @@ impl ControllerSpec {
             ControllerSpec::Mpc(_) => "MPC".into(),
             ControllerSpec::Ampc(_) => "AMPC".into(),
             ControllerSpec::OpenLoop(_) => "open loop".into(),
+            ControllerSpec::External(s) => s.name.clone(),
         }
     }
 
@@ -251,6 +256,7 @@ impl ControllerSpec {
             ControllerSpec::Mpc(s) => s.validate(),
             ControllerSpec::Ampc(s) => s.validate(),
             ControllerSpec::OpenLoop(s) => s.validate(),
+            ControllerSpec::External(s) => s.validate(),
         }
     }
 }
@@ -437,6 +443,14 @@ impl Scenario {
 
     fn validate_control(&self) -> Result<(), SpecError> {
         self.validate_actuation()?;
+        if matches!(self.controller, ControllerSpec::External(_))
+            && self.control.evaluation == Evaluation::PerStage
+        {
+            return Err(SpecError::new(
+                "control.evaluation",
+                "must be zero_order_hold with an external controller (it answers once per control step)",
+            ));
+        }
         if let Some(period) = self.control.period_s {
             check::positive("control.period_s", period)?;
             let ratio = period / self.simulation.step_s;
@@ -558,6 +572,7 @@ fn within_tagged(scenario: &Value, error: SpecError) -> SpecError {
         "mpc" => variant_error::<MpcSettings>(settings),
         "ampc" => variant_error::<AdaptiveMpcSettings>(settings),
         "open_loop" => variant_error::<OpenLoopSettings>(settings),
+        "external" => variant_error::<ExternalSettings>(settings),
         _ => None,
     };
     inner.map_or(error, |inner| inner.within("controller"))
