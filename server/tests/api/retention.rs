@@ -98,14 +98,15 @@ async fn a_run_without_a_trace_keeps_its_metrics_and_its_trace_routes_say_why() 
     );
     // gRPC: the same answer, not INTERNAL.
     let mut grpc = app.grpc().await;
-    let status = grpc
+    let Err(status) = grpc
         .get_trace(rovlab_server::pb::GetTraceRequest {
             id: id.clone(),
             ..Default::default()
         })
         .await
-        .err()
-        .expect("refused");
+    else {
+        panic!("the trace of a run without one is refused");
+    };
     assert_eq!(status.code(), tonic::Code::FailedPrecondition, "{status:?}");
 }
 
