@@ -165,6 +165,10 @@ async fn still_held(context: &WorkerContext, prefetched: Prefetched) -> Option<C
         Ok(Renewal::Renewed { .. }) => Some(prefetched.claim),
         Ok(Renewal::Lost) => None,
         Err(error) => {
+            // As for any renewal the storage refused: the attempt is given back when it lapses.
+            if fault_cause(&error).is_some() {
+                context.store.health().note_lost(&prefetched.claim.token);
+            }
             warn_fault(
                 &RENEW_LOG,
                 context.store.health(),
