@@ -299,12 +299,21 @@ impl Service {
             .map(|(i, row)| (row.id.clone(), i))
             .collect();
         let names_json = serde_json::to_string(names).unwrap_or_else(|_| "[]".into());
+        // Naming the units too makes every value a point lookup of the metrics' primary key
+        // (run_id, units, name) rather than a walk over all of a run's metrics.
+        let units_json = if units == Units::Paper {
+            r#"["si","paper"]"#
+        } else {
+            r#"["si"]"#
+        };
         let values = sqlx::query(
             "SELECT m.run_id, m.name, m.units, m.value FROM runs r \
              JOIN metrics m ON m.run_id = r.id \
-             WHERE r.experiment_id = ? AND m.name IN (SELECT value FROM json_each(?))",
+             WHERE r.experiment_id = ? AND m.units IN (SELECT value FROM json_each(?)) \
+               AND m.name IN (SELECT value FROM json_each(?))",
         )
         .bind(experiment_id)
+        .bind(units_json)
         .bind(names_json)
         .fetch_all(self.inner.store.reader())
         .await?;

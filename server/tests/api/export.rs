@@ -127,6 +127,26 @@ async fn metric_columns_name_one_row_per_run_in_every_format() {
     }
     assert_eq!(rows[0]["parameters"], json!({"/controller/kp/0": 200.0}));
     assert_eq!(rows[1]["parameters"], json!({"/controller/kp/0": 400.0}));
+    // Paper units: Table 1's figure where the metric has one, else the SI value.
+    let paper = app
+        .get_json(&format!(
+            "{path},unstable_onset,compute_seconds&units=paper"
+        ))
+        .await;
+    assert_eq!(paper["units"], "paper");
+    for (row, id) in paper["rows"].as_array().unwrap().iter().zip(&ids) {
+        let metrics = app.get_json(&format!("/v1/runs/{id}/metrics")).await;
+        for name in ["rmse_z", "rms_thrust_rate_4", "compute_seconds"] {
+            let expected = metrics["paper_units"]
+                .get(name)
+                .unwrap_or(&metrics["values"][name]);
+            assert_eq!(&row["metrics"][name], expected, "{name}");
+        }
+        assert_ne!(
+            row["metrics"]["rmse_z"], metrics["values"]["rmse_z"],
+            "rmse_z has a paper figure"
+        );
+    }
 
     let csv = app
         .get(&format!("{path}&format=csv"))
