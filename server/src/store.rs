@@ -307,7 +307,14 @@ impl Store {
         let reader = SqlitePoolOptions::new()
             .max_connections(read_connections.max(1))
             .acquire_timeout(Duration::from_secs(30))
-            .connect_with(options.clone().read_only(true))
+            // A page cache of 16 MiB per reader: a 10 000-run table or metric column reads its
+            // rows' pages from memory rather than through a read(2) each.
+            .connect_with(
+                options
+                    .clone()
+                    .read_only(true)
+                    .pragma("cache_size", "-16384"),
+            )
             .await?;
         let checkpointer = SqlitePoolOptions::new()
             .max_connections(1)
@@ -665,19 +672,27 @@ impl Store {
             .collect()
     }
 
-    /// The metrics of every run of an experiment, by run id, in one query: SI values, and the
-    /// paper-unit ones too with `with_paper`.
+    /// The named metrics of every run of an experiment, by run id, in one query: SI values, and
+    /// the paper-unit ones too with `with_paper` (each a primary-key lookup).
     pub async fn metrics_of_experiment(
         &self,
         experiment_id: &str,
+        names: &[String],
         with_paper: bool,
     ) -> DbResult<std::collections::HashMap<String, Vec<MetricRow>>> {
+        let units = if with_paper {
+            r#"["si","paper"]"#
+        } else {
+            r#"["si"]"#
+        };
         let rows = sqlx::query(
             "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
-             WHERE r.experiment_id = ? AND (m.units = 'si' OR ?)",
+             WHERE r.experiment_id = ? AND m.units IN (SELECT value FROM json_each(?)) \
+               AND m.name IN (SELECT value FROM json_each(?))",
         )
         .bind(experiment_id)
-        .bind(with_paper)
+        .bind(units)
+        .bind(serde_json::to_string(names).unwrap_or_default())
         .fetch_all(&self.reader)
         .await?;
         let mut by_run: std::collections::HashMap<String, Vec<MetricRow>> =

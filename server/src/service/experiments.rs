@@ -315,7 +315,7 @@ impl Service {
                 Some(id) => {
                     self.inner
                         .store
-                        .metrics_of_experiment(id, units == Units::Paper)
+                        .metrics_of_experiment(id, &table_metric_names(), units == Units::Paper)
                         .await?
                 }
                 None => {
@@ -342,4 +342,13 @@ impl Service {
             })
             .collect())
     }
+}
+
+/// Every metric a comparison table shows (its rows' keys: Table 1's, then the extra ones).
+fn table_metric_names() -> Vec<String> {
+    comparison_table(&[], Units::Si)
+        .rows
+        .into_iter()
+        .map(|row| row.metric)
+        .collect()
 }

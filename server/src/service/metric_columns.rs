@@ -240,10 +240,12 @@ impl Service {
         let base: Option<serde_json::Value> = base.and_then(|b| serde_json::from_str(&b).ok());
         // A run of a batch is stored as replacements of the batch's base scenario (small: parsed
         // here); a run stored whole is read whole only when drawn parameters are asked of it,
-        // else SQLite picks out its seed (as JSON text, so a u64 seed keeps every digit).
+        // else SQLite picks out its seed (as JSON text, so a u64 seed keeps every digit), parsing
+        // the scenario only when it names a seed at all.
         let runs = sqlx::query(
             "SELECT id, label, controller, status, tags_json, scenario_patch_json, \
-               CASE WHEN scenario_patch_json IS NULL THEN scenario_json -> '$.seed' END AS whole_seed, \
+               CASE WHEN scenario_patch_json IS NULL AND instr(scenario_json, '\"seed\"') > 0 \
+                 THEN scenario_json -> '$.seed' END AS whole_seed, \
                CASE WHEN scenario_patch_json IS NULL AND ? THEN scenario_json END AS whole_scenario \
              FROM runs WHERE experiment_id = ? ORDER BY position, seq",
         )
