@@ -282,7 +282,7 @@ mod tests {
     use super::*;
     use crate::control::external::ExternalSettings;
     use crate::control::pid::PidSettings;
-    use crate::experiment::presets::{PICKUP_TIME_S, preset};
+    use crate::experiment::presets::{PICKUP_TIME_S, preset, preset_on};
     use crate::experiment::trace::{Trace, derive_channels};
 
     fn external(scenario: &Scenario, action: ActionKind) -> Scenario {
@@ -360,6 +360,44 @@ mod tests {
             }
             assert!(result.metrics.get("controller_seconds_mean").unwrap() > 0.0);
         }
+    }
+
+    #[test]
+    fn a_client_pid_on_the_heavy_goes_through_its_allocation_and_roll_pitch_hold() {
+        let mut builtin = preset_on("paper", Some("pid"), None, Some("bluerov2_heavy")).unwrap();
+        builtin.simulation.duration_s = 3.0;
+        builtin.payload_events.clear();
+        let gains = pid_gains(&builtin);
+        let expected = crate::run(&builtin).unwrap();
+        let (result, _) = drive(&external(&builtin, ActionKind::Force), |o| {
+            pid_action(&gains, o).to_vec()
+        });
+        assert_same_columns(&result.trace, &expected.trace, "heavy");
+        assert!(result.trace.column("thrust_8").is_some());
+    }
+
+    #[test]
+    fn heavy_thrust_actions_and_observations_have_eight_thrusts() {
+        let mut s = external(
+            &preset_on("paper", Some("pid"), None, Some("bluerov2_heavy")).unwrap(),
+            ActionKind::Thrust,
+        );
+        s.simulation.duration_s = 0.1;
+        s.payload_events.clear();
+        let names = observation_names(8);
+        assert_eq!(names.len(), OBSERVATION_LEN + 4);
+        assert_eq!(names[OBSERVATION_LEN + 3], "thrust_8");
+        assert_eq!(observation_names(4), OBSERVATION_NAMES.to_vec());
+        let mut run = ExternalRun::new(&s).unwrap();
+        assert!(matches!(
+            run.act(&[1.0; 4]),
+            Err(ActionError::WrongLength { expected: 8, .. })
+        ));
+        let thrust: Vec<f64> = (1..=8).map(f64::from).collect();
+        run.act(&thrust).unwrap();
+        let o = run.observation().unwrap();
+        assert_eq!(o.len(), names.len());
+        assert_eq!(o[OBSERVATION_LEN - 4..], thrust[..]);
     }
 
     #[test]
