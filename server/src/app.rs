@@ -133,7 +133,12 @@ fn log_access(config: &Config, tokens: &Tokens) {
 async fn open_service(config: &Config) -> anyhow::Result<Service> {
     let store = Store::open(&config.database, config.read_connections)
         .await
-        .with_context(|| format!("opening the database {}", config.database.display()))?;
+        .with_context(|| {
+            format!(
+                "opening the database {}",
+                crate::store::Location::parse(&config.database).redacted()
+            )
+        })?;
     let reaped = queue::reap_expired(&store, config.max_attempts)
         .await
         .context("re-queueing expired leases")?;
@@ -277,7 +282,7 @@ fn serve_all(
     info!(
         address = %listener.local_addr()?,
         workers = config.worker_count(),
-        database = %config.database.display(),
+        database = %crate::store::Location::parse(&config.database).redacted(),
         "serving REST and gRPC"
     );
     let mut servers = JoinSet::new();

@@ -15,6 +15,17 @@ use sqlx::Row;
 use crate::clock::{new_id, now_ms};
 use crate::domain::{RunOutcome, RunStatus};
 use crate::store::{DbResult, MetricRow, Store, insert_trace};
+
+/// The SQLite store behind `$store`, or else the same call on the PostgreSQL one
+/// (`store/postgres_queue.rs`).
+macro_rules! sqlite_or {
+    ($store:ident, $pg:ident => $call:expr) => {
+        let $store = match $store {
+            Store::Sqlite(store) => store,
+            Store::Postgres($pg) => return $call.await,
+        };
+    };
+}
 use crate::trace_codec::{self, EncodedTrace};
 
 /// A run held by a worker.
@@ -82,6 +93,7 @@ fn lease_end(lease: Duration) -> i64 {
 
 /// Claims the oldest queued run, if any.
 pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
+    sqlite_or!(store, pg => pg.claim(lease));
     let token = new_id("claim");
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let row = sqlx::query(
@@ -136,6 +148,7 @@ pub async fn renew(
     lease: Duration,
     progress: f64,
 ) -> DbResult<Renewal> {
+    sqlite_or!(store, pg => pg.renew(claim, lease, progress));
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let cancel: Option<i64> = sqlx::query_scalar(
         "UPDATE runs SET lease_expires_ms = ?, progress = ? WHERE id = ? AND claim_token = ? AND status = 'running' \
@@ -159,6 +172,7 @@ pub async fn renew(
 /// Ends a claimed run and stores its results, all in one transaction. Returns false (storing
 /// nothing) when the claim is no longer current.
 pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbResult<bool> {
+    sqlite_or!(store, pg => pg.finish(claim, finished));
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let updated = sqlx::query(
         "UPDATE runs SET status = ?, outcome = ?, outcome_time_s = ?, error = ?, wall_time_s = ?, progress = ?, \
@@ -216,6 +230,7 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
 /// Hands a claimed run back to the queue (graceful shutdown): the attempt is not counted, and a
 /// run whose cancellation was asked ends cancelled instead.
 pub async fn release(store: &Store, claim: &Claim) -> DbResult<bool> {
+    sqlite_or!(store, pg => pg.release(claim));
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let updated = sqlx::query(
         "UPDATE runs SET status = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'queued' END, \
@@ -249,6 +264,7 @@ pub async fn refund_attempts(
     tokens: &[String],
     cause: &str,
 ) -> DbResult<Vec<String>> {
+    sqlite_or!(store, pg => pg.refund_attempts(tokens, cause));
     let now = now_ms();
     let error = format!("its worker could not write to the database ({cause}); queued again");
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
@@ -287,6 +303,7 @@ pub async fn reap_expired_noting(
     max_attempts: u32,
     note: Option<&str>,
 ) -> DbResult<Reaped> {
+    sqlite_or!(store, pg => pg.reap_expired_noting(max_attempts, note));
     let now = now_ms();
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let rows = sqlx::query(
@@ -320,6 +337,7 @@ pub async fn reap_expired_noting(
 
 /// Runs waiting in the queue.
 pub async fn depth(store: &Store) -> DbResult<i64> {
+    sqlite_or!(store, pg => pg.depth());
     sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE status = 'queued'")
         .fetch_one(store.writer())
         .await

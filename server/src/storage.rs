@@ -31,9 +31,27 @@ const SQLITE_IOERR: i64 = 10;
 const SQLITE_FULL: i64 = 13;
 const SQLITE_CANTOPEN: i64 = 14;
 
+/// PostgreSQL's SQLSTATE classes and codes that mean the server or its storage, not the request,
+/// is at fault: a lost connection (08), no resources (53: disk full, out of memory, too many
+/// connections), an operator or crash shutdown (57P01-57P03), a serialisation failure or
+/// deadlock (40001, 40P01), a read-only standby (25006), a system or I/O error (58).
+fn postgres_fault(code: &str) -> bool {
+    ["08", "53", "58"]
+        .iter()
+        .any(|class| code.starts_with(class))
+        || ["57P01", "57P02", "57P03", "40001", "40P01", "25006"].contains(&code)
+}
+
 /// The cause, when `error` is a storage fault (worth retrying later) rather than a bug.
 pub fn fault_cause(error: &sqlx::Error) -> Option<String> {
     match error {
+        sqlx::Error::Database(database)
+            if database
+                .try_downcast_ref::<sqlx::postgres::PgDatabaseError>()
+                .is_some() =>
+        {
+            postgres_fault(&database.code()?).then(|| database.message().to_string())
+        }
         sqlx::Error::Database(database) => {
             let code = database.code()?.parse::<i64>().ok()? & 0xff;
             [
@@ -109,6 +127,17 @@ pub struct StorageHealth {
 }
 
 impl StorageHealth {
+    /// The health of a database on a server (PostgreSQL): no local file to watch, no local disk
+    /// to measure (the server reports its own faults through errors).
+    pub fn remote() -> Self {
+        StorageHealth {
+            database: PathBuf::new(),
+            opened: None,
+            last_fault: Mutex::new(None),
+            lost: Mutex::new(HashSet::new()),
+        }
+    }
+
     /// Notes the identity of the database file as opened.
     pub fn new(database: &Path) -> Self {
         StorageHealth {
@@ -148,6 +177,9 @@ impl StorageHealth {
 
     /// Whether the reserve is free beside the database.
     pub fn check_space(&self) -> Result<(), String> {
+        if self.database.as_os_str().is_empty() {
+            return Ok(());
+        }
         let directory = self
             .database
             .parent()
@@ -254,6 +286,15 @@ mod tests {
             Some("database or disk is full")
         );
         assert_eq!(health.fault_within(Duration::ZERO), None);
+    }
+
+    #[test]
+    fn postgres_connection_and_resource_errors_are_faults_and_constraint_errors_are_not() {
+        assert!(postgres_fault("08006"));
+        assert!(postgres_fault("53100"));
+        assert!(postgres_fault("57P01"));
+        assert!(!postgres_fault("23505"));
+        assert!(!postgres_fault("42P01"));
     }
 
     #[test]

@@ -1,7 +1,9 @@
-//! The SQLite database: connections, migrations, and the rows of runs, experiments, metrics and
-//! traces. The queue's state transitions live in [`crate::queue`].
+//! The store: runs, experiments, metrics and traces, behind one interface ([`Store`]) with two
+//! backends, SQLite (this file, the embedded default) and PostgreSQL ([`PgStore`], for several
+//! hosts); `--database` picks one ([`Location`]). The queue's state transitions live in
+//! [`crate::queue`] (SQLite) and `postgres_queue` (PostgreSQL).
 //!
-//! WAL mode with a busy timeout; every write goes through one writer connection (SQLite allows one
+//! The SQLite backend: WAL mode with a busy timeout; every write goes through one writer connection (SQLite allows one
 //! writer at a time anyway, and a single connection turns lock contention into queueing inside the
 //! pool), and write transactions start with `BEGIN IMMEDIATE` so they take the write lock up front
 //! instead of failing with SQLITE_BUSY half-way. Reads use a separate pool.
@@ -20,16 +22,23 @@ pub use crate::domain::{RunOutcome, RunStatus};
 use crate::storage::StorageHealth;
 use crate::trace_codec::EncodedTrace;
 
+mod backend;
 mod edits;
+mod postgres;
+mod postgres_edits;
+mod postgres_queue;
 mod probe;
+pub use backend::{Location, Store};
 pub use edits::{DeletedRun, Patch};
+pub use postgres::PgStore;
 
 pub type DbResult<T> = Result<T, sqlx::Error>;
 
-static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/sqlite");
 
+/// The SQLite backend of [`Store`].
 #[derive(Clone)]
-pub struct Store {
+pub struct SqliteStore {
     writer: SqlitePool,
     reader: SqlitePool,
     checkpointer: SqlitePool,
@@ -284,9 +293,9 @@ pub fn controller_key(label: &str) -> String {
         .collect()
 }
 
-impl Store {
+impl SqliteStore {
     /// Opens (creating if needed) and migrates the database at `path`.
-    pub async fn open(path: &Path, read_connections: u32) -> DbResult<Store> {
+    pub async fn open(path: &Path, read_connections: u32) -> DbResult<SqliteStore> {
         let options = SqliteConnectOptions::new()
             .filename(path)
             .create_if_missing(true)
@@ -314,7 +323,7 @@ impl Store {
             .acquire_timeout(Duration::from_secs(30))
             .connect_with(options.clone().pragma("wal_autocheckpoint", "0"))
             .await?;
-        Ok(Store {
+        Ok(SqliteStore {
             writer,
             reader,
             checkpointer,

@@ -7,7 +7,7 @@
 
 use sqlx::Row;
 
-use super::{DbResult, RunStatus, Store, decode_error};
+use super::{DbResult, RunStatus, SqliteStore, decode_error};
 
 /// A rename or retag; `None` leaves the field as it is. `tags` replaces the whole set.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -37,7 +37,7 @@ fn tags_json(tags: &[String]) -> String {
     serde_json::to_string(tags).unwrap_or_else(|_| "[]".into())
 }
 
-impl Store {
+impl SqliteStore {
     /// Deletes a run and everything stored about it; `None` when there is no such run.
     pub async fn delete_run(&self, id: &str) -> DbResult<Option<DeletedRun>> {
         let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;

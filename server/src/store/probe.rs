@@ -3,14 +3,14 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use super::{DbResult, Store};
+use super::{DbResult, SqliteStore};
 use crate::clock::now_ms;
 use crate::storage::StorageHealth;
 
 /// A probe write that takes longer than this counts as failed (the writer is stuck or starved).
 const PROBE_TIMEOUT: Duration = Duration::from_secs(2);
 
-impl Store {
+impl SqliteStore {
     /// What is known of the storage under this database (shared by every clone).
     pub fn health(&self) -> &Arc<StorageHealth> {
         &self.health

@@ -6,7 +6,7 @@ use std::time::Duration;
 use rovlab_server::queue::{self, FinishedRun};
 use rovlab_server::store::{MetricRow, NewRun, RunStatus, Store};
 
-use crate::helpers::{paper_pid, slow_run, spawn_app_in, spawn_app_with};
+use crate::helpers::{paper_pid, slow_run, spawn_app_in, spawn_app_with, test_database};
 
 #[tokio::test]
 async fn a_run_whose_worker_dies_is_requeued_and_completes_exactly_once() {
@@ -53,7 +53,7 @@ async fn a_run_whose_worker_dies_is_requeued_and_completes_exactly_once() {
     app.stop().await;
 }
 
-fn new_run(id: &str) -> NewRun {
+pub(crate) fn new_run(id: &str) -> NewRun {
     NewRun {
         id: id.into(),
         position: None,
@@ -71,7 +71,7 @@ fn new_run(id: &str) -> NewRun {
     }
 }
 
-fn finished() -> FinishedRun {
+pub(crate) fn finished() -> FinishedRun {
     FinishedRun {
         status: RunStatus::Done,
         outcome: Some(rovlab_server::store::RunOutcome::Completed),
@@ -92,7 +92,9 @@ fn finished() -> FinishedRun {
 #[tokio::test]
 async fn a_stale_claim_can_neither_renew_nor_store_results() {
     let dir = tempfile::tempdir().unwrap();
-    let store = Store::open(&dir.path().join("q.db"), 2).await.unwrap();
+    let store = Store::open(&test_database(dir.path(), "q.db").await, 2)
+        .await
+        .unwrap();
     store
         .insert_runs(None, &[new_run("run_a")], 10)
         .await
@@ -143,7 +145,9 @@ async fn a_stale_claim_can_neither_renew_nor_store_results() {
 #[tokio::test]
 async fn a_run_whose_workers_keep_dying_fails_after_the_attempt_limit() {
     let dir = tempfile::tempdir().unwrap();
-    let store = Store::open(&dir.path().join("q.db"), 2).await.unwrap();
+    let store = Store::open(&test_database(dir.path(), "q.db").await, 2)
+        .await
+        .unwrap();
     store
         .insert_runs(None, &[new_run("run_b")], 10)
         .await
@@ -188,7 +192,9 @@ async fn graceful_shutdown_hands_unfinished_runs_back_to_the_queue() {
     );
 
     // The interrupted run went back to the queue, uncounted, and the queued one stayed queued.
-    let store = Store::open(&dir.path().join("rovlab.db"), 1).await.unwrap();
+    let store = Store::open(&test_database(dir.path(), "rovlab.db").await, 1)
+        .await
+        .unwrap();
     let interrupted = store.get_run(&running).await.unwrap().unwrap();
     assert_eq!(interrupted.status, RunStatus::Queued);
     assert_eq!(interrupted.attempts, 0);

@@ -81,6 +81,9 @@ fn heavy_run(i: usize) -> Value {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_disk_delays_acknowledged_runs_and_refuses_new_ones_with_503() {
+    if crate::helpers::sqlite_only("a_full_disk_delays_acknowledged_runs") {
+        return;
+    }
     let Some(tmpfs) = Tmpfs::mount("64m") else {
         return;
     };
@@ -198,6 +201,9 @@ async fn a_full_disk_delays_acknowledged_runs_and_refuses_new_ones_with_503() {
 
 #[tokio::test]
 async fn a_database_deleted_under_the_server_makes_it_not_ready() {
+    if crate::helpers::sqlite_only("a_database_deleted_under_the_server_makes_it_not_ready") {
+        return;
+    }
     let app = spawn_app_with(|_| {}).await;
     assert_eq!(app.get("/readyz").await.status(), 200);
     std::fs::remove_file(&app.database).expect("the database is deleted");

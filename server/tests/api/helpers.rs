@@ -1,7 +1,12 @@
 //! `spawn_app()`: the real server on port 0 with a temporary database, and helpers to drive it.
+//!
+//! Every test runs on the backend `ROVLAB_TEST_DATABASE` selects: unset, a SQLite file in the
+//! test's temporary directory; a `postgres://` URL of a server (its maintenance database, e.g.
+//! `postgres://rovlab@127.0.0.1:5432/postgres`), a fresh database of the test's own on that
+//! server. `scripts/test-all` runs the suite both ways.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use rovlab_server::app::Application;
@@ -42,7 +47,7 @@ pub async fn spawn_app_in(
     dir: std::sync::Arc<tempfile::TempDir>,
     configure: impl FnOnce(&mut Config),
 ) -> TestApp {
-    let database = dir.path().join("rovlab.db");
+    let database = test_database(dir.path(), "rovlab.db").await;
     let mut config = Config::with_database(&database);
     config.listen = "127.0.0.1:0".parse().unwrap();
     config.workers = 2;
@@ -180,8 +185,20 @@ impl TestApp {
         }
     }
 
-    /// Direct read access to the database, for checks the API does not expose.
+    /// Direct read access to the database, for checks the API does not expose: `sql` (with one
+    /// `?` for `id`) gives one integer.
     pub async fn sql_count(&self, sql: &str, id: &str) -> i64 {
+        if let Some(url) = postgres_url(&self.database) {
+            let pool = sqlx::PgPool::connect(&url).await.unwrap();
+            let sql = format!("SELECT ({})::BIGINT", sql.replace('?', "$1"));
+            let count: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
+                .bind(id)
+                .fetch_one(&pool)
+                .await
+                .unwrap();
+            pool.close().await;
+            return count.unwrap_or(0);
+        }
         let options = sqlx::sqlite::SqliteConnectOptions::new()
             .filename(&self.database)
             .read_only(true);
@@ -194,6 +211,61 @@ impl TestApp {
         pool.close().await;
         count
     }
+}
+
+/// The PostgreSQL server the tests run on, if `ROVLAB_TEST_DATABASE` names one.
+pub fn test_postgres() -> Option<String> {
+    std::env::var("ROVLAB_TEST_DATABASE")
+        .ok()
+        .filter(|url| url.starts_with("postgres://") || url.starts_with("postgresql://"))
+}
+
+/// True (with a note on stderr) when the test is about SQLite's file and the suite runs on
+/// PostgreSQL.
+pub fn sqlite_only(test: &str) -> bool {
+    let skip = test_postgres().is_some();
+    if skip {
+        eprintln!("SKIPPED on PostgreSQL: {test} is about the SQLite file");
+    }
+    skip
+}
+
+fn postgres_url(database: &Path) -> Option<String> {
+    let text = database.to_string_lossy();
+    text.starts_with("postgres").then(|| text.into_owned())
+}
+
+/// The database named `name` of a test whose files live in `dir`: `dir/name` on SQLite; on
+/// PostgreSQL a database of the test server named after both (created when missing), so an app
+/// restarted on the same `dir` finds its data again.
+pub async fn test_database(dir: &Path, name: &str) -> PathBuf {
+    let Some(server) = test_postgres() else {
+        return dir.join(name);
+    };
+    use std::hash::{Hash, Hasher};
+    let mut hasher = std::hash::DefaultHasher::new();
+    (dir, name).hash(&mut hasher);
+    let database = format!("rovlab_test_{:016x}", hasher.finish());
+    let admin = sqlx::PgPool::connect(&server)
+        .await
+        .expect("ROVLAB_TEST_DATABASE: a PostgreSQL server");
+    let exists: bool =
+        sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM pg_database WHERE datname = $1)")
+            .bind(&database)
+            .fetch_one(&admin)
+            .await
+            .unwrap();
+    if !exists {
+        sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {database}")))
+            .execute(&admin)
+            .await
+            .expect("a test database");
+    }
+    admin.close().await;
+    let base = server
+        .rsplit_once('/')
+        .map_or(server.as_str(), |(base, _)| base);
+    PathBuf::from(format!("{base}/{database}"))
 }
 
 /// The paper run with the PID controller, as a submission.

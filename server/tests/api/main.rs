@@ -15,4 +15,5 @@ mod monte_carlo;
 mod reads;
 mod runs;
 mod series;
+mod shared_store;
 mod validation;

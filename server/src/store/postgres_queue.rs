@@ -1,0 +1,228 @@
+//! The queue's transitions on PostgreSQL, with the guarantees of [`crate::queue`] across hosts:
+//! a claim is one `UPDATE ... WHERE seq = (SELECT ... FOR UPDATE SKIP LOCKED)` (oldest first; two
+//! workers never take the same row, and neither waits for the other's lock); every later write
+//! names the claim token (fencing), so a worker whose lease expired stores nothing; the reaper is
+//! one `UPDATE` that any node may run at any time (a row another reaper already returned no longer
+//! matches its `WHERE`).
+
+use std::time::Duration;
+
+use sqlx::{Postgres, QueryBuilder, Row};
+
+use super::DbResult;
+use super::postgres::{PgStore, insert_trace};
+use crate::clock::{new_id, now_ms};
+use crate::domain::RunOutcome;
+use crate::queue::{Claim, FinishedRun, Reaped, Renewal};
+use crate::trace_codec;
+
+/// The `NOTIFY` channel told when runs are queued (new, handed back or reaped).
+pub const QUEUED_CHANNEL: &str = "rovlab_queued";
+
+fn lease_end(lease: Duration) -> i64 {
+    now_ms() + lease.as_millis() as i64
+}
+
+impl PgStore {
+    pub async fn claim(&self, lease: Duration) -> DbResult<Option<Claim>> {
+        let token = new_id("claim");
+        let row = sqlx::query(
+            "UPDATE runs SET status = 'running', claim_token = $1, lease_expires_ms = $2, attempts = attempts + 1, \
+             started_ms = $3, progress = 0 \
+             WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED) \
+             RETURNING id, attempts, scenario_json, scenario_patch_json, duration_s, keep_trace, \
+             (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json",
+        )
+        .bind(&token)
+        .bind(lease_end(lease))
+        .bind(now_ms())
+        .fetch_optional(self.pool())
+        .await?;
+        let Some(row) = row else {
+            return Ok(None);
+        };
+        let scenario_json = super::postgres::whole_scenario(&row, row.try_get("scenario_json")?)?;
+        Ok(Some(Claim {
+            run_id: row.try_get("id")?,
+            token,
+            attempt: row.try_get("attempts")?,
+            scenario_json,
+            duration_s: row.try_get("duration_s")?,
+            keep_trace: row.try_get("keep_trace")?,
+        }))
+    }
+
+    pub async fn renew(&self, claim: &Claim, lease: Duration, progress: f64) -> DbResult<Renewal> {
+        let cancel: Option<bool> = sqlx::query_scalar(
+            "UPDATE runs SET lease_expires_ms = $1, progress = $2 \
+             WHERE id = $3 AND claim_token = $4 AND status = 'running' RETURNING cancel_requested",
+        )
+        .bind(lease_end(lease))
+        .bind(progress)
+        .bind(&claim.run_id)
+        .bind(&claim.token)
+        .fetch_optional(self.pool())
+        .await?;
+        Ok(match cancel {
+            Some(cancel_requested) => Renewal::Renewed { cancel_requested },
+            None => Renewal::Lost,
+        })
+    }
+
+    pub async fn finish(&self, claim: &Claim, finished: &FinishedRun) -> DbResult<bool> {
+        let mut tx = self.pool().begin().await?;
+        let updated = sqlx::query(
+            "UPDATE runs SET status = $1, outcome = $2, outcome_time_s = $3, error = $4, wall_time_s = $5, progress = $6, \
+             finished_ms = $7, claim_token = NULL, lease_expires_ms = NULL \
+             WHERE id = $8 AND claim_token = $9 AND status = 'running'",
+        )
+        .bind(finished.status.as_str())
+        .bind(finished.outcome.map(RunOutcome::as_str))
+        .bind(finished.outcome_time_s)
+        .bind(&finished.error)
+        .bind(finished.wall_time_s)
+        .bind(finished.progress)
+        .bind(now_ms())
+        .bind(&claim.run_id)
+        .bind(&claim.token)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if updated != 1 {
+            tx.rollback().await?;
+            return Ok(false);
+        }
+        for batch in finished.metrics.chunks(200) {
+            let mut insert =
+                QueryBuilder::<Postgres>::new("INSERT INTO metrics (run_id, units, name, value) ");
+            insert.push_values(batch, |mut row, metric| {
+                row.push_bind(claim.run_id.clone())
+                    .push_bind(if metric.paper { "paper" } else { "si" })
+                    .push_bind(metric.name.clone())
+                    // A NaN is stored as NULL, as SQLite does.
+                    .push_bind(metric.value.filter(|value| !value.is_nan()));
+            });
+            insert.build().execute(&mut *tx).await?;
+        }
+        if let Some(trace) = &finished.trace {
+            insert_trace(&mut tx, &claim.run_id, trace, trace_codec::ENCODING).await?;
+        }
+        for series in &finished.series {
+            sqlx::query(
+                "INSERT INTO run_series (run_id, name, points, time, value) VALUES ($1, $2, $3, $4, $5)",
+            )
+            .bind(&claim.run_id)
+            .bind(&series.name)
+            .bind(series.points as i64)
+            .bind(&series.time)
+            .bind(&series.value)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    pub async fn release(&self, claim: &Claim) -> DbResult<bool> {
+        let mut tx = self.pool().begin().await?;
+        let updated = sqlx::query(
+            "UPDATE runs SET status = CASE WHEN cancel_requested THEN 'cancelled' ELSE 'queued' END, \
+             finished_ms = CASE WHEN cancel_requested THEN $1 ELSE NULL END, \
+             attempts = GREATEST(attempts - 1, 0), progress = 0, claim_token = NULL, lease_expires_ms = NULL \
+             WHERE id = $2 AND claim_token = $3 AND status = 'running'",
+        )
+        .bind(now_ms())
+        .bind(&claim.run_id)
+        .bind(&claim.token)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        notify_queued(&mut tx).await?;
+        tx.commit().await?;
+        Ok(updated == 1)
+    }
+
+    pub async fn refund_attempts(&self, tokens: &[String], cause: &str) -> DbResult<Vec<String>> {
+        let now = now_ms();
+        let error = format!("its worker could not write to the database ({cause}); queued again");
+        let mut later = Vec::new();
+        for token in tokens {
+            let refunded = sqlx::query(
+                "UPDATE runs SET attempts = GREATEST(attempts - 1, 0), error = $1 \
+                 WHERE claim_token = $2 AND status = 'running' AND lease_expires_ms < $3",
+            )
+            .bind(&error)
+            .bind(token)
+            .bind(now)
+            .execute(self.pool())
+            .await?
+            .rows_affected();
+            if refunded == 0 {
+                let held: i64 = sqlx::query_scalar(
+                    "SELECT COUNT(*) FROM runs WHERE claim_token = $1 AND status = 'running'",
+                )
+                .bind(token)
+                .fetch_one(self.pool())
+                .await?;
+                if held > 0 {
+                    later.push(token.clone());
+                }
+            }
+        }
+        Ok(later)
+    }
+
+    pub async fn reap_expired_noting(
+        &self,
+        max_attempts: u32,
+        note: Option<&str>,
+    ) -> DbResult<Reaped> {
+        let mut tx = self.pool().begin().await?;
+        let rows = sqlx::query(
+            "UPDATE runs SET \
+               status = CASE WHEN cancel_requested THEN 'cancelled' WHEN attempts >= $1 THEN 'failed' ELSE 'queued' END, \
+               error = CASE WHEN NOT cancel_requested AND attempts >= $1 \
+                       THEN 'its worker stopped renewing its lease ' || attempts || ' times' || COALESCE($3::TEXT, '') \
+                       ELSE error END, \
+               finished_ms = CASE WHEN cancel_requested OR attempts >= $1 THEN $2 ELSE NULL END, \
+               progress = 0, claim_token = NULL, lease_expires_ms = NULL \
+             WHERE status = 'running' AND lease_expires_ms < $2 \
+             RETURNING id, status",
+        )
+        .bind(i64::from(max_attempts))
+        .bind(now_ms())
+        .bind(note)
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut reaped = Reaped::default();
+        for row in rows {
+            let id: String = row.try_get("id")?;
+            let status: String = row.try_get("status")?;
+            match status.as_str() {
+                "queued" => reaped.requeued.push(id),
+                "failed" => reaped.failed.push(id),
+                _ => reaped.cancelled.push(id),
+            }
+        }
+        if !reaped.requeued.is_empty() {
+            notify_queued(&mut tx).await?;
+        }
+        tx.commit().await?;
+        Ok(reaped)
+    }
+
+    pub async fn depth(&self) -> DbResult<i64> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE status = 'queued'")
+            .fetch_one(self.pool())
+            .await
+    }
+}
+
+/// Wakes workers listening on [`QUEUED_CHANNEL`] when the transaction commits.
+async fn notify_queued(tx: &mut sqlx::PgConnection) -> DbResult<()> {
+    sqlx::query("SELECT pg_notify($1, '')")
+        .bind(QUEUED_CHANNEL)
+        .execute(&mut *tx)
+        .await
+        .map(|_| ())
+}
