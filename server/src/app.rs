@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
+use axum::response::IntoResponse;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinSet;
@@ -154,6 +155,96 @@ async fn open_service(config: &Config) -> anyhow::Result<Service> {
     Ok(service)
 }
 
+/// A worker-only node (`rovlab-server worker`): workers, the lease reaper and the cross-node
+/// relay on a shared PostgreSQL store, and no API port; Prometheus metrics on `metrics_listen`
+/// when given. It shuts down like the API node: SIGTERM lets running runs finish within the grace
+/// period, then hands the rest back to the queue.
+pub async fn run_worker_node(
+    config: Config,
+    metrics_listen: Option<SocketAddr>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    config.validate().map_err(anyhow::Error::msg)?;
+    let location = crate::store::Location::parse(&config.database);
+    if !location.is_shared() {
+        anyhow::bail!(
+            "a worker-only node needs a shared PostgreSQL store (--database postgres://...); {} \
+             is a SQLite file, which only the one host that owns it can use: run `rovlab-server` \
+             (API and workers) there instead",
+            location.redacted()
+        );
+    }
+    if config.worker_count() == 0 {
+        anyhow::bail!("--workers must be at least 1 on a worker-only node");
+    }
+    let metrics = match metrics_listen {
+        Some(address) => Some(bind(address).await?),
+        None => None,
+    };
+    let service = open_service(&config).await?;
+    let mut background = Background::start(&service);
+    let (stop, stop_rx) = watch::channel(false);
+    let mut servers = JoinSet::new();
+    if let Some(listener) = metrics {
+        info!(address = %listener.local_addr()?, "serving Prometheus metrics");
+        let limits = ConnectionLimits::from_config(&config);
+        let router = metrics_router(service.clone());
+        servers.spawn(serve::serve(listener, router, limits, stop_rx));
+    }
+    info!(
+        workers = config.worker_count(),
+        name = %config.worker_name(),
+        database = %location.redacted(),
+        "worker node running"
+    );
+    let ending = background.supervise(shutdown).await;
+    if let Ending::TaskDied(cause) = &ending {
+        error!(%cause, "a background task died: shutting down");
+    }
+    info!(
+        "shutting down: no new work; running runs get {:?}",
+        config.shutdown_grace()
+    );
+    service.stop_accepting();
+    let _ = stop.send(true);
+    background.drain(&service).await;
+    close_servers(servers).await;
+    service.store().close().await;
+    info!("stopped");
+    match ending {
+        Ending::Signal => Ok(()),
+        Ending::TaskDied(cause) => Err(anyhow::anyhow!("a background task died: {cause}")),
+    }
+}
+
+/// `/metrics` alone, for a worker node.
+fn metrics_router(service: Service) -> axum::Router {
+    axum::Router::new()
+        .route(
+            "/metrics",
+            axum::routing::get(
+                |axum::extract::State(service): axum::extract::State<Service>| async move {
+                    match service.prometheus().await {
+                        Ok(text) => (
+                            [(
+                                axum::http::header::CONTENT_TYPE,
+                                "text/plain; version=0.0.4; charset=utf-8",
+                            )],
+                            text,
+                        )
+                            .into_response(),
+                        Err(error) => (
+                            axum::http::StatusCode::SERVICE_UNAVAILABLE,
+                            error.to_string(),
+                        )
+                            .into_response(),
+                    }
+                },
+            ),
+        )
+        .with_state(service)
+}
+
 /// Why serving ended.
 #[derive(Debug, PartialEq)]
 enum Ending {
@@ -179,6 +270,13 @@ impl Background {
             tasks.spawn(worker::run_worker(context.clone(), index, phase_rx.clone()));
         }
         tasks.spawn(reap_periodically(service.clone(), phase_rx.clone()));
+        let relay = crate::relay::Relay {
+            store: service.store().clone(),
+            events: service.events().clone(),
+            running: service.running().clone(),
+            work: service.work_signal().clone(),
+        };
+        tasks.spawn(relay.run(phase_rx.clone()));
         tasks.spawn(checkpoint_periodically(
             service.store().clone(),
             phase_rx.clone(),
@@ -316,6 +414,7 @@ fn worker_context(service: &Service) -> WorkerContext {
         telemetry: service.telemetry().clone(),
         work: service.work_signal().clone(),
         lease: service.config().lease(),
+        name: service.config().worker_name().into(),
         run_timeout: service.config().run_timeout(),
     }
 }

@@ -22,13 +22,24 @@ pub struct Config {
     #[arg(long, env = "ROVLAB_GRPC_LISTEN")]
     pub grpc_listen: Option<SocketAddr>,
 
-    /// SQLite database file; created and migrated on first start.
+    /// The store: a SQLite database file (created and migrated on first start), or a
+    /// `postgres://user@host/db` URL of a PostgreSQL database that several nodes share (migrated
+    /// by whichever starts first; TLS options go in the URL, e.g. `?sslmode=verify-full`).
     #[arg(long, env = "ROVLAB_DATABASE", default_value = "rovlab.db")]
     pub database: PathBuf,
 
-    /// Simulation worker threads; 0 means one per core.
-    #[arg(long, env = "ROVLAB_WORKERS", default_value_t = 0)]
+    /// Simulation worker threads (default: one per core); 0 serves the API only, for replicas
+    /// whose runs execute on worker nodes (`rovlab-server worker`).
+    #[arg(long, env = "ROVLAB_WORKERS", default_value_t = cores())]
     pub workers: usize,
+
+    /// This node's name, recorded with each run attempt its workers take (default: hostname:pid).
+    #[arg(long = "name", env = "ROVLAB_WORKER_NAME")]
+    pub worker_name: Option<String>,
+
+    /// A role other than API and workers together (the default).
+    #[command(subcommand)]
+    pub role: Option<Role>,
 
     /// Most runs waiting in the queue; beyond it submissions get 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "ROVLAB_MAX_QUEUE", default_value_t = 10_000)]
@@ -190,6 +201,51 @@ pub struct Config {
     /// Retry-After.
     #[arg(long, env = "ROVLAB_MAX_CONCURRENT_TRACE_READS", default_value_t = 4)]
     pub max_concurrent_trace_reads: usize,
+}
+
+/// One per core, the default of `--workers`.
+fn cores() -> usize {
+    std::thread::available_parallelism()
+        .map(usize::from)
+        .unwrap_or(1)
+}
+
+/// What a node does besides (or instead of) serving the API.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum Role {
+    /// Workers only, on a shared PostgreSQL store: claims and runs simulations, listens on no API
+    /// port. Settings of leases, attempts and timeouts are the server's flags (given before
+    /// `worker`) or their ROVLAB_* variables.
+    Worker(WorkerRole),
+    /// Copies every experiment, run, metric and trace of a SQLite store into an empty PostgreSQL
+    /// one, then verifies counts and trace checksums.
+    MigrateStore(MigrateStore),
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct WorkerRole {
+    /// The shared store: a `postgres://` URL (a SQLite file cannot be shared between hosts).
+    #[arg(long, env = "ROVLAB_DATABASE")]
+    pub database: PathBuf,
+    /// Simulation worker threads (default: one per core).
+    #[arg(long, env = "ROVLAB_WORKERS", default_value_t = cores())]
+    pub workers: usize,
+    /// This worker's name in each run attempt it takes (default: hostname:pid).
+    #[arg(long, env = "ROVLAB_WORKER_NAME")]
+    pub name: Option<String>,
+    /// Serve Prometheus metrics (`/metrics`) on this address; none by default.
+    #[arg(long, env = "ROVLAB_METRICS_LISTEN")]
+    pub metrics_listen: Option<SocketAddr>,
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct MigrateStore {
+    /// The SQLite store to copy from (read only).
+    #[arg(long)]
+    pub from: PathBuf,
+    /// The empty PostgreSQL store to copy into (`postgres://...`).
+    #[arg(long)]
+    pub to: PathBuf,
 }
 
 /// A configuration value that must not be shown: `Debug` prints `[redacted]`.
@@ -356,15 +412,16 @@ impl Config {
         ]
     }
 
-    /// Worker threads after resolving 0 to the number of cores.
+    /// Worker threads of this node (0: API only).
     pub fn worker_count(&self) -> usize {
-        if self.workers == 0 {
-            std::thread::available_parallelism()
-                .map(usize::from)
-                .unwrap_or(1)
-        } else {
-            self.workers
-        }
+        self.workers
+    }
+
+    /// The name this node's workers record with each attempt.
+    pub fn worker_name(&self) -> String {
+        self.worker_name
+            .clone()
+            .unwrap_or_else(crate::queue::default_worker_name)
     }
 
     pub fn lease(&self) -> Duration {

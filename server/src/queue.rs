@@ -91,26 +91,54 @@ fn lease_end(lease: Duration) -> i64 {
     now_ms() + lease.as_millis() as i64
 }
 
-/// Claims the oldest queued run, if any.
+/// Claims the oldest queued run, if any, as [`default_worker_name`].
 pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
-    sqlite_or!(store, pg => pg.claim(lease));
+    claim_as(store, lease, &default_worker_name()).await
+}
+
+/// `hostname:pid`: what a worker is called unless `--name` says otherwise.
+pub fn default_worker_name() -> String {
+    let mut buffer = [0u8; 256];
+    // SAFETY: the buffer is writable for its whole length; the name is NUL-terminated within it.
+    let named = unsafe { libc::gethostname(buffer.as_mut_ptr().cast(), buffer.len()) } == 0;
+    let end = buffer.iter().position(|&b| b == 0).unwrap_or(0);
+    let host = match named {
+        true if end > 0 => String::from_utf8_lossy(&buffer[..end]).into_owned(),
+        _ => "localhost".to_string(),
+    };
+    format!("{host}:{}", std::process::id())
+}
+
+/// Claims the oldest queued run, if any, recording `worker` as the one that runs this attempt.
+pub async fn claim_as(store: &Store, lease: Duration, worker: &str) -> DbResult<Option<Claim>> {
+    sqlite_or!(store, pg => pg.claim(lease, worker));
     let token = new_id("claim");
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let row = sqlx::query(
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
-         started_ms = ?, progress = 0 \
+         started_ms = ?, progress = 0, worker = ? \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
          RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace",
     )
     .bind(&token)
     .bind(lease_end(lease))
     .bind(now_ms())
+    .bind(worker)
     .fetch_optional(&mut *tx)
     .await?;
     let Some(row) = row else {
         tx.commit().await?;
         return Ok(None);
     };
+    sqlx::query(
+        "INSERT INTO run_attempts (run_id, attempt, worker, claimed_ms) VALUES (?, ?, ?, ?)",
+    )
+    .bind(row.try_get::<String, _>("id")?)
+    .bind(row.try_get::<i64, _>("attempts")?)
+    .bind(worker)
+    .bind(now_ms())
+    .execute(&mut *tx)
+    .await?;
     let patch: Option<String> = row.try_get("scenario_patch_json")?;
     let base: Option<String> = match &patch {
         Some(_) => sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = ?")

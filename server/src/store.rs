@@ -31,6 +31,7 @@ mod probe;
 pub use backend::{Location, Store};
 pub use edits::{DeletedRun, Patch};
 pub use postgres::PgStore;
+pub use postgres_queue::QUEUED_CHANNEL;
 
 pub type DbResult<T> = Result<T, sqlx::Error>;
 
@@ -72,16 +73,20 @@ pub struct RunRecord {
     pub created_ms: i64,
     pub started_ms: Option<i64>,
     pub finished_ms: Option<i64>,
+    /// The worker that claimed the run last (`None` before its first claim).
+    pub worker: Option<String>,
+    /// The worker of each attempt, oldest first; empty in listings.
+    pub attempt_workers: Vec<String>,
 }
 
 const RUN_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms";
+     wall_time_s, created_ms, started_ms, finished_ms, worker";
 
 /// [`RUN_COLUMNS`] without the scenario: what listings read.
 const RUN_SUMMARY_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, '' AS scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms";
+     wall_time_s, created_ms, started_ms, finished_ms, worker";
 
 /// A run's scenario, with the patch and its batch's base when it is stored as one.
 const RUN_SCENARIO_COLUMNS: &str = "scenario_patch_json, \
@@ -135,6 +140,8 @@ fn run_from_row(row: &SqliteRow) -> DbResult<RunRecord> {
         created_ms: row.try_get("created_ms")?,
         started_ms: row.try_get("started_ms")?,
         finished_ms: row.try_get("finished_ms")?,
+        worker: row.try_get("worker")?,
+        attempt_workers: Vec::new(),
     })
 }
 
@@ -492,13 +499,18 @@ impl SqliteStore {
             .bind(id)
             .fetch_optional(&self.reader)
             .await?;
-        row.as_ref()
-            .map(|row| {
-                let mut run = run_from_row(row)?;
-                run.scenario_json = whole_scenario(row, std::mem::take(&mut run.scenario_json))?;
-                Ok(run)
-            })
-            .transpose()
+        let Some(row) = row else {
+            return Ok(None);
+        };
+        let mut run = run_from_row(&row)?;
+        run.scenario_json = whole_scenario(&row, std::mem::take(&mut run.scenario_json))?;
+        run.attempt_workers = sqlx::query_scalar(
+            "SELECT worker FROM run_attempts WHERE run_id = ? ORDER BY attempt, claimed_ms",
+        )
+        .bind(id)
+        .fetch_all(&self.reader)
+        .await?;
+        Ok(Some(run))
     }
 
     /// Runs newest first, strictly older than `before_seq` when given, at most `limit`.

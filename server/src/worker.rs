@@ -39,6 +39,8 @@ pub struct WorkerContext {
     /// Notified when a submission may have made work available.
     pub work: Arc<Notify>,
     pub lease: Duration,
+    /// Recorded with each attempt this worker takes (`--name`, by default hostname:pid).
+    pub name: Arc<str>,
     /// Wall-time limit of one run.
     pub run_timeout: Duration,
 }
@@ -71,7 +73,7 @@ pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::
         if *phase.borrow() != Phase::Running {
             break;
         }
-        match queue::claim(&context.store, context.lease).await {
+        match queue::claim_as(&context.store, context.lease, &context.name).await {
             Ok(Some(claim)) => {
                 let span = info_span!("run", run_id = %claim.run_id, attempt = claim.attempt, worker = index);
                 let started = Instant::now();

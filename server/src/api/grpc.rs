@@ -120,6 +120,8 @@ fn run_pb(run: RunView) -> pb::Run {
         duration_s: run.duration_s,
         outcome_time_s: run.outcome_time_s,
         wall_time_s: run.wall_time_s,
+        worker: run.worker.unwrap_or_default(),
+        attempt_workers: run.attempt_workers,
         id: run.id,
     }
 }
@@ -146,6 +148,8 @@ fn summary_pb(run: RunSummary) -> pb::Run {
         duration_s: run.duration_s,
         outcome_time_s: run.outcome_time_s,
         wall_time_s: run.wall_time_s,
+        worker: run.worker.unwrap_or_default(),
+        attempt_workers: Vec::new(),
         id: run.id,
     }
 }

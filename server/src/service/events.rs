@@ -4,14 +4,14 @@
 //! it misses nothing between the two. Events are best-effort (a slow watcher may lag and skip some);
 //! the stored state is the truth and watchers re-read it when they lag or every second.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
 use crate::domain::{RunOutcome, RunStatus};
 use crate::store::RunRecord;
 
 /// Progress or a status change of one run.
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct RunEvent {
     pub id: String,
     pub status: RunStatus,

@@ -167,6 +167,8 @@ impl Service {
             created_at: rfc3339(run.created_ms),
             started_at: run.started_ms.map(rfc3339),
             finished_at: run.finished_ms.map(rfc3339),
+            worker: run.worker,
+            attempt_workers: run.attempt_workers,
             name: run.name,
             id: run.id,
         }

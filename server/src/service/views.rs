@@ -42,6 +42,10 @@ pub struct RunView {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+    /// The worker that claimed the run last (its `--name`, by default hostname:pid).
+    pub worker: Option<String>,
+    /// The worker of each attempt, oldest first.
+    pub attempt_workers: Vec<String>,
 }
 
 /// A run in a listing: a [`RunView`] without the scenario (which can be megabytes; read it from
@@ -75,6 +79,8 @@ pub struct RunSummary {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+    /// The worker that claimed the run last.
+    pub worker: Option<String>,
 }
 
 impl From<RunView> for RunSummary {
@@ -99,6 +105,7 @@ impl From<RunView> for RunSummary {
             created_at: run.created_at,
             started_at: run.started_at,
             finished_at: run.finished_at,
+            worker: run.worker,
         }
     }
 }

@@ -39,11 +39,11 @@ pub struct PgStore {
 
 pub(super) const RUN_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms";
+     wall_time_s, created_ms, started_ms, finished_ms, worker";
 
 const RUN_SUMMARY_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, '' AS scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms";
+     wall_time_s, created_ms, started_ms, finished_ms, worker";
 
 const RUN_SCENARIO_COLUMNS: &str = "scenario_patch_json, \
      (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json";
@@ -81,6 +81,8 @@ pub(super) fn run_from_row(row: &PgRow) -> DbResult<RunRecord> {
         created_ms: row.try_get("created_ms")?,
         started_ms: row.try_get("started_ms")?,
         finished_ms: row.try_get("finished_ms")?,
+        worker: row.try_get("worker")?,
+        attempt_workers: Vec::new(),
     })
 }
 
@@ -278,13 +280,18 @@ impl PgStore {
             .bind(id)
             .fetch_optional(&self.pool)
             .await?;
-        row.as_ref()
-            .map(|row| {
-                let mut run = run_from_row(row)?;
-                run.scenario_json = whole_scenario(row, std::mem::take(&mut run.scenario_json))?;
-                Ok(run)
-            })
-            .transpose()
+        let Some(row) = row else {
+            return Ok(None);
+        };
+        let mut run = run_from_row(&row)?;
+        run.scenario_json = whole_scenario(&row, std::mem::take(&mut run.scenario_json))?;
+        run.attempt_workers = sqlx::query_scalar(
+            "SELECT worker FROM run_attempts WHERE run_id = $1 ORDER BY attempt, claimed_ms",
+        )
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(Some(run))
     }
 
     pub async fn list_runs(

@@ -24,18 +24,23 @@ fn lease_end(lease: Duration) -> i64 {
 }
 
 impl PgStore {
-    pub async fn claim(&self, lease: Duration) -> DbResult<Option<Claim>> {
+    pub async fn claim(&self, lease: Duration, worker: &str) -> DbResult<Option<Claim>> {
         let token = new_id("claim");
+        // The attempt's row is written by the same statement (a data-modifying CTE).
         let row = sqlx::query(
-            "UPDATE runs SET status = 'running', claim_token = $1, lease_expires_ms = $2, attempts = attempts + 1, \
-             started_ms = $3, progress = 0 \
+            "WITH claimed AS (UPDATE runs SET status = 'running', claim_token = $1, lease_expires_ms = $2, \
+             attempts = attempts + 1, started_ms = $3, progress = 0, worker = $4 \
              WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED) \
              RETURNING id, attempts, scenario_json, scenario_patch_json, duration_s, keep_trace, \
-             (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json",
+             (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json), \
+             attempt AS (INSERT INTO run_attempts (run_id, attempt, worker, claimed_ms) \
+             SELECT id, attempts, $4, $3 FROM claimed) \
+             SELECT * FROM claimed",
         )
         .bind(&token)
         .bind(lease_end(lease))
         .bind(now_ms())
+        .bind(worker)
         .fetch_optional(self.pool())
         .await?;
         let Some(row) = row else {

@@ -12,6 +12,8 @@ mod health;
 mod helpers;
 mod hostile;
 mod monte_carlo;
+mod multinode;
+mod nodes;
 mod reads;
 mod runs;
 mod series;

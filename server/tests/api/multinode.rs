@@ -1,0 +1,250 @@
+//! Two API replicas and three worker processes (each its own OS process, over loopback TCP) on
+//! one PostgreSQL store: 300 runs submitted alternately to both replicas; one worker killed with
+//! SIGKILL mid-batch, another stopped with SIGTERM; every run done exactly once, at least two
+//! workers ran runs, a run watched over SSE on the replica that did not receive it is seen to the
+//! end, and a worker started afterwards picks up new work. PostgreSQL only (SQLite is one host).
+
+use std::collections::HashSet;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+
+use crate::helpers::{test_database, test_postgres};
+
+const SERVER: &str = env!("CARGO_BIN_EXE_rovlab-server");
+/// Short leases so a killed worker's run comes back within a second or two.
+const NODE_FLAGS: [&str; 6] = [
+    "--lease-seconds",
+    "1",
+    "--reap-interval-seconds",
+    "0.2",
+    "--shutdown-grace-seconds",
+    "20",
+];
+
+struct Node(Child);
+
+impl Drop for Node {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn api_node(database: &str, port: u16) -> Node {
+    let child = Command::new(SERVER)
+        .args(NODE_FLAGS)
+        .args(["--workers", "0", "--database", database])
+        .args(["--listen", &format!("127.0.0.1:{port}")])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("an API replica starts");
+    Node(child)
+}
+
+fn worker_node(database: &str, name: &str) -> Node {
+    let child = Command::new(SERVER)
+        .args(NODE_FLAGS)
+        .args([
+            "worker",
+            "--database",
+            database,
+            "--workers",
+            "1",
+            "--name",
+            name,
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("a worker starts");
+    Node(child)
+}
+
+async fn wait_ready(http: &reqwest::Client, base: &str) {
+    for _ in 0..300 {
+        if let Ok(response) = http.get(format!("{base}/readyz")).send().await
+            && response.status() == 200
+        {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("{base} did not become ready");
+}
+
+/// A paper PID run shortened to 5 simulated seconds (tens of milliseconds of work).
+fn short_run(index: usize) -> Value {
+    json!({"preset": "paper", "controller": "pid", "name": format!("multi {index}"),
+           "overrides": {"simulation": {"duration_s": 5.0}}})
+}
+
+async fn count(pool: &sqlx::PgPool, sql: &str) -> i64 {
+    sqlx::query_scalar(sqlx::AssertSqlSafe(sql.to_string()))
+        .fetch_one(pool)
+        .await
+        .unwrap()
+}
+
+async fn wait_done(pool: &sqlx::PgPool, total: i64, timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let done = count(pool, "SELECT COUNT(*) FROM runs WHERE status = 'done'").await;
+        if done >= total {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{done} of {total} runs done in {timeout:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn two_replicas_and_three_workers_run_300_runs_exactly_once_through_kills() {
+    if test_postgres().is_none() {
+        eprintln!("SKIPPED on SQLite: the multi-node test needs a shared PostgreSQL store");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let database = test_database(dir.path(), "multinode").await;
+    let url = database.to_string_lossy().into_owned();
+    // Migrated once before the nodes start at once (they would migrate under the lock anyway).
+    rovlab_server::store::Store::open(&database, 1)
+        .await
+        .unwrap()
+        .close()
+        .await;
+    let pool = sqlx::PgPool::connect(&url).await.unwrap();
+    let http = reqwest::Client::new();
+    let ports = [free_port(), free_port()];
+    let _apis: Vec<Node> = ports.iter().map(|port| api_node(&url, *port)).collect();
+    let bases: Vec<String> = ports
+        .iter()
+        .map(|p| format!("http://127.0.0.1:{p}"))
+        .collect();
+    for base in &bases {
+        wait_ready(&http, base).await;
+    }
+    let mut workers: Vec<Option<Node>> = ["w1", "w2", "w3"]
+        .iter()
+        .map(|name| Some(worker_node(&url, name)))
+        .collect();
+
+    // 300 runs, alternately to replica 0 and 1; run 151 (to replica 0) is watched on replica 1.
+    let mut ids = Vec::new();
+    let mut watcher = None;
+    for index in 0..300 {
+        let base = &bases[index % 2];
+        let response = http
+            .post(format!("{base}/v1/runs"))
+            .json(&short_run(index))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 202);
+        let id = response.json::<Value>().await.unwrap()["id"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        if index == 150 {
+            let events = format!("{}/v1/runs/{id}/events", bases[1]);
+            let http = http.clone();
+            watcher = Some(tokio::spawn(async move {
+                let mut response = http.get(events).send().await.unwrap();
+                let mut text = String::new();
+                while let Some(chunk) = response.chunk().await.unwrap() {
+                    text.push_str(&String::from_utf8_lossy(&chunk));
+                }
+                text
+            }));
+        }
+        ids.push(id);
+    }
+
+    // Mid-batch: w1 dies (SIGKILL), then w2 is asked to stop (SIGTERM) and drains.
+    wait_done(&pool, 60, Duration::from_secs(120)).await;
+    let mut killed = workers[0].take().unwrap();
+    killed.0.kill().unwrap();
+    killed.0.wait().unwrap();
+    wait_done(&pool, 150, Duration::from_secs(120)).await;
+    let mut stopped = workers[1].take().unwrap();
+    // SAFETY: a plain signal to a child process this test started.
+    unsafe { libc::kill(stopped.0.id() as i32, libc::SIGTERM) };
+    let status = stopped.0.wait().unwrap();
+    assert!(
+        status.success(),
+        "a SIGTERM'd worker drains and exits 0: {status}"
+    );
+    wait_done(&pool, 300, Duration::from_secs(240)).await;
+
+    // Exactly once: every run done, one trace each, the same number of metric rows each.
+    assert_eq!(
+        count(&pool, "SELECT COUNT(*) FROM runs WHERE status <> 'done'").await,
+        0
+    );
+    assert_eq!(count(&pool, "SELECT COUNT(*) FROM traces").await, 300);
+    assert_eq!(
+        count(&pool, "SELECT COUNT(DISTINCT n) FROM (SELECT COUNT(*) AS n FROM metrics GROUP BY run_id) AS per_run").await,
+        1,
+        "every run stored its metrics once"
+    );
+    let workers_used: Vec<String> =
+        sqlx::query_scalar("SELECT DISTINCT worker FROM runs ORDER BY worker")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+    assert!(
+        workers_used.len() >= 2,
+        "runs spread over workers: {workers_used:?}"
+    );
+    let submitted: HashSet<&String> = ids.iter().collect();
+    assert_eq!(submitted.len(), 300);
+
+    // The watched run's stream on the other replica ran to its end.
+    let text = tokio::time::timeout(Duration::from_secs(30), watcher.unwrap())
+        .await
+        .expect("the SSE stream ends")
+        .unwrap();
+    let last = text
+        .split("\n\n")
+        .filter_map(|block| block.lines().find_map(|l| l.strip_prefix("data: ")))
+        .last()
+        .map(|data| serde_json::from_str::<Value>(data).unwrap())
+        .expect("events");
+    assert_eq!(last["status"], "done", "{text}");
+    assert_eq!(last["progress"], 1.0);
+
+    // With w3 stopped too, a worker started afterwards takes the new work.
+    let mut third = workers[2].take().unwrap();
+    unsafe { libc::kill(third.0.id() as i32, libc::SIGTERM) };
+    assert!(third.0.wait().unwrap().success());
+    let _late = worker_node(&url, "w4");
+    for index in 0..6 {
+        let response = http
+            .post(format!("{}/v1/runs", bases[index % 2]))
+            .json(&short_run(300 + index))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 202);
+    }
+    wait_done(&pool, 306, Duration::from_secs(60)).await;
+    assert_eq!(
+        count(&pool, "SELECT COUNT(*) FROM runs WHERE worker = 'w4'").await,
+        6,
+        "the restarted worker ran the new runs"
+    );
+    pool.close().await;
+}
