@@ -86,7 +86,7 @@ async fn wait_ready(http: &reqwest::Client, base: &str) {
 /// A paper PID run shortened to 5 simulated seconds (tens of milliseconds of work).
 fn short_run(index: usize) -> Value {
     json!({"preset": "paper", "controller": "pid", "name": format!("multi {index}"),
-           "overrides": {"simulation": {"duration_s": 5.0}}})
+           "overrides": {"simulation": {"duration_s": 5.0}, "payload_events": []}})
 }
 
 async fn count(pool: &sqlx::PgPool, sql: &str) -> i64 {
@@ -153,7 +153,7 @@ async fn two_replicas_and_three_workers_run_300_runs_exactly_once_through_kills(
             .send()
             .await
             .unwrap();
-        assert_eq!(response.status(), 202);
+        assert_eq!(response.status(), 202, "{}", response.text().await.unwrap());
         let id = response.json::<Value>().await.unwrap()["id"]
             .as_str()
             .unwrap()
