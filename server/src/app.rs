@@ -34,6 +34,7 @@ pub struct Application {
     tokens: Tokens,
     listener: TcpListener,
     grpc_listener: Option<TcpListener>,
+    tls: Option<tokio_rustls::TlsAcceptor>,
 }
 
 impl Application {
@@ -42,6 +43,7 @@ impl Application {
         config.validate().map_err(anyhow::Error::msg)?;
         let tokens = Tokens::load(&config)?;
         auth::check_exposure(&config, &tokens)?;
+        let tls = api::tls::acceptor(&config)?;
         let listener = bind(config.listen).await?;
         let grpc_listener = match config.grpc_listen {
             Some(address) => Some(bind(address).await?),
@@ -52,6 +54,7 @@ impl Application {
             tokens,
             listener,
             grpc_listener,
+            tls,
         })
     }
 
@@ -80,6 +83,7 @@ impl Application {
             tokens,
             listener,
             grpc_listener,
+            tls,
         } = self;
         log_access(&config, &tokens);
         let guard = Guard::new(&config, tokens);
@@ -87,7 +91,12 @@ impl Application {
         let mut background = Background::start(&service);
         let grpc = api::grpc_services(service.clone()).await?;
         let (stop, stop_rx) = watch::channel(false);
-        let servers = serve_all(&service, &grpc, guard, listener, grpc_listener, stop_rx)?;
+        let listeners = Listeners {
+            main: listener,
+            grpc: grpc_listener,
+            tls,
+        };
+        let servers = serve_all(&service, &grpc, guard, listeners, stop_rx)?;
 
         let ending = background.supervise(shutdown).await;
         if let Ending::TaskDied(cause) = &ending {
@@ -189,7 +198,7 @@ pub async fn run_worker_node(
         info!(address = %listener.local_addr()?, "serving Prometheus metrics");
         let limits = ConnectionLimits::from_config(&config);
         let router = metrics_router(service.clone());
-        servers.spawn(serve::serve(listener, router, limits, stop_rx));
+        servers.spawn(serve::serve(listener, router, limits, None, stop_rx));
     }
     info!(
         workers = config.worker_count(),
@@ -357,15 +366,27 @@ fn layered(router: axum::Router, guard: &Arc<Guard>) -> axum::Router {
         )
 }
 
-/// Starts serving REST and gRPC on `listener`, and gRPC alone on `grpc_listener`, until `stop`.
+/// The bound listeners and the TLS they serve with (none: plaintext).
+struct Listeners {
+    main: TcpListener,
+    grpc: Option<TcpListener>,
+    tls: Option<tokio_rustls::TlsAcceptor>,
+}
+
+/// Starts serving REST and gRPC on the main listener, and gRPC alone on the gRPC one, until
+/// `stop`.
 fn serve_all(
     service: &Service,
     grpc: &api::GrpcServices,
     guard: Arc<Guard>,
-    listener: TcpListener,
-    grpc_listener: Option<TcpListener>,
+    listeners: Listeners,
     stop: watch::Receiver<bool>,
 ) -> anyhow::Result<JoinSet<()>> {
+    let Listeners {
+        main: listener,
+        grpc: grpc_listener,
+        tls,
+    } = listeners;
     let config = service.config();
     let limits = ConnectionLimits::from_config(config);
     let router = layered(
@@ -381,14 +402,21 @@ fn serve_all(
         address = %listener.local_addr()?,
         workers = config.worker_count(),
         database = %crate::store::Location::parse(&config.database).redacted(),
+        tls = tls.is_some(),
         "serving REST and gRPC"
     );
     let mut servers = JoinSet::new();
-    servers.spawn(serve::serve(listener, router, limits, stop.clone()));
+    servers.spawn(serve::serve(
+        listener,
+        router,
+        limits,
+        tls.clone(),
+        stop.clone(),
+    ));
     if let Some(grpc_listener) = grpc_listener {
         info!(address = %grpc_listener.local_addr()?, "serving gRPC");
         let grpc_router = layered(grpc.router.clone(), &guard);
-        servers.spawn(serve::serve(grpc_listener, grpc_router, limits, stop));
+        servers.spawn(serve::serve(grpc_listener, grpc_router, limits, tls, stop));
     }
     Ok(servers)
 }

@@ -108,6 +108,19 @@ pub struct Config {
     #[arg(long, env = "ROVLAB_AUTH_READS", default_value_t = false)]
     pub auth_reads: bool,
 
+    /// PEM certificate chain: every listener serves REST and gRPC over TLS (with --tls-key).
+    #[arg(long, env = "ROVLAB_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "ROVLAB_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+
+    /// Accept API tokens in plaintext on a non-loopback address (refused otherwise: a token
+    /// would cross the network readable), for a server behind a TLS-terminating load balancer.
+    #[arg(long, env = "ROVLAB_ALLOW_PLAINTEXT_PUBLIC", default_value_t = false)]
+    pub allow_plaintext_public: bool,
+
     /// Serve a non-loopback address without API tokens (refused otherwise).
     #[arg(
         long,
@@ -305,6 +318,9 @@ impl Config {
     pub fn validate(&self) -> Result<(), String> {
         for (flag, value, range) in self.durations() {
             check_duration(flag, value, range)?;
+        }
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return Err("--tls-cert and --tls-key must be given together".into());
         }
         if self.workers > 1024 {
             return Err("--workers must be at most 1024".into());

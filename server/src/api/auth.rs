@@ -145,6 +145,18 @@ impl Tokens {
 
 /// Refuses to serve a non-loopback address without tokens unless told to.
 pub fn check_exposure(config: &Config, tokens: &Tokens) -> anyhow::Result<()> {
+    let plaintext = config.tls_cert.is_none() && !config.allow_plaintext_public;
+    if !tokens.is_empty() && plaintext {
+        for address in std::iter::once(config.listen).chain(config.grpc_listen) {
+            if !address.ip().is_loopback() {
+                anyhow::bail!(
+                    "refusing to take API tokens in plaintext on {address}: they would cross the \
+                     network readable. Give --tls-cert and --tls-key, or pass \
+                     --allow-plaintext-public when a TLS-terminating load balancer is in front"
+                );
+            }
+        }
+    }
     if !tokens.is_empty() || config.allow_unauthenticated_public {
         return Ok(());
     }

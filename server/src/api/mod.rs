@@ -12,6 +12,7 @@ pub mod rate_limit;
 pub mod rest;
 pub mod sampled_figures;
 pub mod serve;
+pub mod tls;
 pub mod trace_body;
 
 use std::convert::Infallible;

@@ -150,8 +150,10 @@ async fn the_server_refuses_a_public_address_without_tokens_unless_told() {
     let mut allowed = config.clone();
     allowed.allow_unauthenticated_public = true;
     assert!(Application::build(allowed).await.is_ok());
+    // Tokens in plaintext on a public address need --allow-plaintext-public (or TLS): see tls.rs.
     let mut with_tokens = config;
     with_token(&mut with_tokens);
+    with_tokens.allow_plaintext_public = true;
     assert!(Application::build(with_tokens).await.is_ok());
 }
 

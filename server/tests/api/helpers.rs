@@ -52,6 +52,20 @@ pub async fn spawn_app_in(
     config.listen = "127.0.0.1:0".parse().unwrap();
     config.workers = 2;
     configure(&mut config);
+    // Over TLS the tests reach the server by name, trusting its certificate.
+    let (scheme, host, http) = match &config.tls_cert {
+        Some(cert) => {
+            let pem = std::fs::read(cert).expect("the test certificate");
+            let root = reqwest::Certificate::from_pem(&pem).expect("a PEM certificate");
+            let http = reqwest::Client::builder()
+                .use_rustls_tls()
+                .add_root_certificate(root)
+                .build()
+                .unwrap();
+            ("https", "localhost", http)
+        }
+        None => ("http", "127.0.0.1", reqwest::Client::new()),
+    };
     let application = Application::build(config)
         .await
         .expect("the application builds");
@@ -64,8 +78,8 @@ pub async fn spawn_app_in(
     let app = TestApp {
         address,
         grpc_address,
-        base: format!("http://{address}"),
-        http: reqwest::Client::new(),
+        base: format!("{scheme}://{host}:{}", address.port()),
+        http,
         database,
         shutdown: Some(shutdown),
         handle: Some(handle),

@@ -18,4 +18,5 @@ mod reads;
 mod runs;
 mod series;
 mod shared_store;
+mod tls;
 mod validation;
