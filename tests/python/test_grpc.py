@@ -239,3 +239,42 @@ def test_a_single_run_and_its_trace(client):
     assert len(t) == 7001 and t[0] == 0.0 and t[-1] == 70.0
     metrics = stub.GetMetrics(pb.GetMetricsRequest(id=run_id))
     assert math.isfinite(metrics.values["rmse_x"])
+
+
+def test_grpc_over_tls_with_the_servers_root_certificate(stubs, tmp_path):
+    """A server with --tls-cert/--tls-key (a certificate made here with openssl) answers a
+    secure channel that trusts that certificate, on the same port as REST."""
+    pb, pb_grpc = stubs
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+         "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1",
+         "-keyout", str(key), "-out", str(cert)],
+        check=True, capture_output=True,
+    )
+    port = free_port()
+    log = open(tmp_path / "server.log", "w")
+    process = subprocess.Popen(
+        [str(server_binary()), "--listen", f"127.0.0.1:{port}", "--database", str(tmp_path / "tls.db"),
+         "--tls-cert", str(cert), "--tls-key", str(key)],
+        stdout=log, stderr=subprocess.STDOUT,
+    )
+    try:
+        credentials = grpc.ssl_channel_credentials(root_certificates=cert.read_bytes())
+        channel = grpc.secure_channel(f"localhost:{port}", credentials)
+        grpc.channel_ready_future(channel).result(timeout=30)
+        stub = pb_grpc.ExperimentsStub(channel)
+        run_id = stub.SubmitRun(pb.SubmitRunRequest(preset="paper", controller="pid")).id
+        events = list(stub.WatchRun(pb.WatchRunRequest(id=run_id), timeout=120))
+        assert events[-1].status == pb.RUN_STATUS_DONE, events[-1]
+        assert stub.GetRun(pb.GetRunRequest(id=run_id)).worker, "the run names its worker"
+        channel.close()
+        # A channel that does not trust the certificate is refused.
+        untrusted = grpc.secure_channel(f"localhost:{port}", grpc.ssl_channel_credentials())
+        with pytest.raises(grpc.FutureTimeoutError):
+            grpc.channel_ready_future(untrusted).result(timeout=3)
+        untrusted.close()
+    finally:
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0
+        log.close()
