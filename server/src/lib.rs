@@ -10,6 +10,7 @@ pub mod app;
 pub mod clock;
 pub mod config;
 pub mod domain;
+pub mod fixtures;
 pub mod migrate_store;
 pub mod queue;
 pub mod relay;

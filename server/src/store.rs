@@ -259,6 +259,21 @@ pub struct MetricRow {
     pub value: Option<f64>,
 }
 
+/// A run as the metric-column export reads it: its scenario as stored (a patch, or the seed and
+/// when asked the whole scenario of a run stored whole).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MetricColumnRun {
+    pub id: String,
+    pub label: String,
+    pub controller: String,
+    pub status: String,
+    pub tags_json: String,
+    pub scenario_patch_json: Option<String>,
+    /// The `seed` of a run stored whole, as JSON text (a u64 keeps every digit).
+    pub whole_seed: Option<String>,
+    pub whole_scenario: Option<String>,
+}
+
 /// What a trace holds, without its samples.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TraceInfo {
@@ -520,34 +535,17 @@ impl SqliteStore {
         before_seq: Option<i64>,
         limit: u32,
     ) -> DbResult<Vec<RunRecord>> {
-        let mut query: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
-            "SELECT {RUN_SUMMARY_COLUMNS} FROM runs WHERE 1 = 1"
-        ));
-        if let Some(status) = filter.status {
-            query.push(" AND status = ").push_bind(status.as_str());
-        }
-        if let Some(key) = &filter.controller_key {
-            query.push(" AND controller_key = ").push_bind(key.clone());
-        }
-        if let Some(experiment) = &filter.experiment_id {
-            query
-                .push(" AND experiment_id = ")
-                .push_bind(experiment.clone());
-        }
-        if let Some(tag) = &filter.tag {
-            query
-                .push(" AND seq IN (SELECT run_seq FROM run_tags WHERE tag = ")
-                .push_bind(tag.clone())
-                .push(")");
-        }
-        if let Some(before) = before_seq {
-            query.push(" AND seq < ").push_bind(before);
-        }
-        query
-            .push(" ORDER BY seq DESC LIMIT ")
-            .push_bind(i64::from(limit));
+        let mut query = list_runs_query("", filter, before_seq, limit);
         let rows = query.build().fetch_all(&self.reader).await?;
         rows.iter().map(run_from_row).collect()
+    }
+
+    /// SQLite's plan for [`Store::list_runs`] with `filter`: one `detail` per step (`SEARCH runs
+    /// USING INDEX ...`, `SCAN runs`, ...), so tests can check every filter has an index.
+    pub async fn list_runs_plan(&self, filter: &RunFilter) -> DbResult<Vec<String>> {
+        let mut query = list_runs_query("EXPLAIN QUERY PLAN ", filter, Some(i64::MAX), 50);
+        let rows = query.build().fetch_all(&self.reader).await?;
+        rows.iter().map(|row| row.try_get("detail")).collect()
     }
 
     pub async fn runs_of_experiment(&self, experiment_id: &str) -> DbResult<Vec<RunRecord>> {
@@ -698,6 +696,78 @@ impl SqliteStore {
             .collect()
     }
 
+    /// The base scenario of a batch's runs (JSON), if the experiment has one.
+    pub async fn experiment_base_scenario(&self, id: &str) -> DbResult<Option<String>> {
+        Ok(
+            sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&self.reader)
+                .await?
+                .flatten(),
+        )
+    }
+
+    /// The runs of an experiment in position order, for metric columns; `with_whole` also reads
+    /// the whole scenario of runs stored whole.
+    pub async fn metric_column_runs(
+        &self,
+        experiment_id: &str,
+        with_whole: bool,
+    ) -> DbResult<Vec<MetricColumnRun>> {
+        let rows = sqlx::query(
+            "SELECT id, label, controller, status, tags_json, scenario_patch_json, \
+               CASE WHEN scenario_patch_json IS NULL THEN scenario_json -> '$.seed' END AS whole_seed, \
+               CASE WHEN scenario_patch_json IS NULL AND ? THEN scenario_json END AS whole_scenario \
+             FROM runs WHERE experiment_id = ? ORDER BY position, seq",
+        )
+        .bind(with_whole)
+        .bind(experiment_id)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter().map(metric_column_run).collect()
+    }
+
+    /// The named metrics (both unit systems) of every run of an experiment: `(run id, metric)`.
+    pub async fn experiment_metric_values(
+        &self,
+        experiment_id: &str,
+        names: &[String],
+    ) -> DbResult<Vec<(String, MetricRow)>> {
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        self.experiment_metrics(experiment_id, &names).await
+    }
+
+    /// The metrics of every run of an experiment, by run id, in one query: SI values, and the
+    /// paper-unit ones too with `with_paper`.
+    pub async fn metrics_of_experiment(
+        &self,
+        experiment_id: &str,
+        with_paper: bool,
+    ) -> DbResult<std::collections::HashMap<String, Vec<MetricRow>>> {
+        let rows = sqlx::query(
+            "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
+             WHERE r.experiment_id = ? AND (m.units = 'si' OR ?)",
+        )
+        .bind(experiment_id)
+        .bind(with_paper)
+        .fetch_all(&self.reader)
+        .await?;
+        let mut by_run: std::collections::HashMap<String, Vec<MetricRow>> =
+            std::collections::HashMap::new();
+        for row in &rows {
+            let units: String = row.try_get("units")?;
+            by_run
+                .entry(row.try_get("run_id")?)
+                .or_default()
+                .push(MetricRow {
+                    name: row.try_get("name")?,
+                    paper: units == "paper",
+                    value: row.try_get("value")?,
+                });
+        }
+        Ok(by_run)
+    }
+
     pub async fn trace_info(&self, run_id: &str) -> DbResult<Option<TraceInfo>> {
         let row = sqlx::query(
             "SELECT columns_json, derived_json, row_count, chunk_rows, encoding, raw_bytes, stored_bytes FROM traces WHERE run_id = ?",
@@ -796,6 +866,66 @@ impl SqliteStore {
             .await?;
         Ok((row.try_get("raw")?, row.try_get("stored")?))
     }
+}
+
+pub(crate) fn metric_column_run<R: Row>(row: &R) -> DbResult<MetricColumnRun>
+where
+    for<'r> String: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+    for<'a> &'a str: sqlx::ColumnIndex<R>,
+{
+    Ok(MetricColumnRun {
+        id: row.try_get("id")?,
+        label: row.try_get("label")?,
+        controller: row.try_get("controller")?,
+        status: row.try_get("status")?,
+        tags_json: row.try_get("tags_json")?,
+        scenario_patch_json: row.try_get("scenario_patch_json")?,
+        whole_seed: row.try_get("whole_seed")?,
+        whole_scenario: row.try_get("whole_scenario")?,
+    })
+}
+
+/// The query of a run listing, after `prefix` (empty, or `EXPLAIN QUERY PLAN `).
+fn list_runs_query(
+    prefix: &str,
+    filter: &RunFilter,
+    before_seq: Option<i64>,
+    limit: u32,
+) -> QueryBuilder<Sqlite> {
+    // A tag filter walks the tag's run_tags entries newest first (its primary key is (tag,
+    // run_seq)) and stops at a page: `seq IN (SELECT ...)` would first collect every run with the
+    // tag, which for a tag most runs carry is the whole table.
+    let (from, seq) = match &filter.tag {
+        Some(_) => (
+            "run_tags JOIN runs ON runs.seq = run_tags.run_seq",
+            "run_tags.run_seq",
+        ),
+        None => ("runs", "seq"),
+    };
+    let mut query: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
+        "{prefix}SELECT {RUN_SUMMARY_COLUMNS} FROM {from} WHERE 1 = 1"
+    ));
+    if let Some(tag) = &filter.tag {
+        query.push(" AND run_tags.tag = ").push_bind(tag.clone());
+    }
+    if let Some(status) = filter.status {
+        query.push(" AND status = ").push_bind(status.as_str());
+    }
+    if let Some(key) = &filter.controller_key {
+        query.push(" AND controller_key = ").push_bind(key.clone());
+    }
+    if let Some(experiment) = &filter.experiment_id {
+        query
+            .push(" AND experiment_id = ")
+            .push_bind(experiment.clone());
+    }
+    if let Some(before) = before_seq {
+        query.push(format!(" AND {seq} < ")).push_bind(before);
+    }
+    query
+        .push(format!(" ORDER BY {seq} DESC LIMIT "))
+        .push_bind(i64::from(limit));
+    query
 }
 
 /// The experiment an idempotency key was used for, when the key is `experiment`'s: the same

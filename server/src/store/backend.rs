@@ -7,8 +7,8 @@ use std::sync::Arc;
 
 use super::{
     BatchOptions, CancelOutcome, ChunkRow, DbResult, DeletedRun, ExperimentRecord, InsertOutcome,
-    MetricRow, NewExperiment, NewRun, Patch, PgStore, RunFilter, RunRecord, SeriesRow, SqliteStore,
-    TraceInfo,
+    MetricColumnRun, MetricRow, NewExperiment, NewRun, Patch, PgStore, RunFilter, RunRecord,
+    SeriesRow, SqliteStore, TraceInfo,
 };
 use crate::storage::StorageHealth;
 
@@ -107,6 +107,17 @@ impl Store {
         }
     }
 
+    /// SQLite's plan for [`Store::list_runs`] with `filter` (for the query-plan test); an
+    /// error on PostgreSQL, whose planner is checked by its own statistics.
+    pub async fn list_runs_plan(&self, filter: &RunFilter) -> DbResult<Vec<String>> {
+        match self {
+            Store::Sqlite(store) => store.list_runs_plan(filter).await,
+            Store::Postgres(_) => Err(sqlx::Error::Protocol(
+                "query plans are reported for SQLite only".into(),
+            )),
+        }
+    }
+
     /// The backend's name, for logs and `/metrics`.
     pub fn backend(&self) -> &'static str {
         match self {
@@ -144,6 +155,14 @@ forward! {
     fn experiment_run_labels(&self, experiment_id: &str) -> DbResult<Vec<(String, String)>>;
     /// The named metrics of every run of an experiment, in one query: `(run id, metric)`.
     fn experiment_metrics(&self, experiment_id: &str, names: &[&str]) -> DbResult<Vec<(String, MetricRow)>>;
+    /// The base scenario of a batch's runs (JSON), if the experiment has one.
+    fn experiment_base_scenario(&self, id: &str) -> DbResult<Option<String>>;
+    /// The runs of an experiment in position order, for metric columns.
+    fn metric_column_runs(&self, experiment_id: &str, with_whole: bool) -> DbResult<Vec<MetricColumnRun>>;
+    /// The named metrics (both unit systems) of every run of an experiment.
+    fn experiment_metric_values(&self, experiment_id: &str, names: &[String]) -> DbResult<Vec<(String, MetricRow)>>;
+    /// The metrics of every run of an experiment, by run id: SI, and paper units with `with_paper`.
+    fn metrics_of_experiment(&self, experiment_id: &str, with_paper: bool) -> DbResult<std::collections::HashMap<String, Vec<MetricRow>>>;
     fn trace_info(&self, run_id: &str) -> DbResult<Option<TraceInfo>>;
     /// The chunks of one channel overlapping rows `[first_row, end_row)`, in order.
     fn trace_chunks(&self, run_id: &str, channel: usize, first_row: usize, end_row: usize) -> DbResult<Vec<ChunkRow>>;

@@ -14,9 +14,9 @@ use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions, PgRow};
 use sqlx::{Postgres, QueryBuilder, Row};
 
 use super::{
-    BatchOptions, CancelOutcome, ChunkRow, DbResult, ExperimentRecord, InsertOutcome, MetricRow,
-    NewExperiment, NewRun, RunFilter, RunRecord, RunStatus, SeriesRow, TraceInfo, controller_key,
-    decode_error,
+    BatchOptions, CancelOutcome, ChunkRow, DbResult, ExperimentRecord, InsertOutcome,
+    MetricColumnRun, MetricRow, NewExperiment, NewRun, RunFilter, RunRecord, RunStatus, SeriesRow,
+    TraceInfo, controller_key, decode_error,
 };
 use crate::clock::now_ms;
 use crate::storage::StorageHealth;
@@ -300,9 +300,20 @@ impl PgStore {
         before_seq: Option<i64>,
         limit: u32,
     ) -> DbResult<Vec<RunRecord>> {
+        // As on SQLite: a tag filter walks the tag's run_tags rows newest first.
+        let (from, seq) = match &filter.tag {
+            Some(_) => (
+                "run_tags JOIN runs ON runs.seq = run_tags.run_seq",
+                "run_tags.run_seq",
+            ),
+            None => ("runs", "seq"),
+        };
         let mut query: QueryBuilder<Postgres> = QueryBuilder::new(format!(
-            "SELECT {RUN_SUMMARY_COLUMNS} FROM runs WHERE 1 = 1"
+            "SELECT {RUN_SUMMARY_COLUMNS} FROM {from} WHERE 1 = 1"
         ));
+        if let Some(tag) = &filter.tag {
+            query.push(" AND run_tags.tag = ").push_bind(tag.clone());
+        }
         if let Some(status) = filter.status {
             query.push(" AND status = ").push_bind(status.as_str());
         }
@@ -314,17 +325,11 @@ impl PgStore {
                 .push(" AND experiment_id = ")
                 .push_bind(experiment.clone());
         }
-        if let Some(tag) = &filter.tag {
-            query
-                .push(" AND seq IN (SELECT run_seq FROM run_tags WHERE tag = ")
-                .push_bind(tag.clone())
-                .push(")");
-        }
         if let Some(before) = before_seq {
-            query.push(" AND seq < ").push_bind(before);
+            query.push(format!(" AND {seq} < ")).push_bind(before);
         }
         query
-            .push(" ORDER BY seq DESC LIMIT ")
+            .push(format!(" ORDER BY {seq} DESC LIMIT "))
             .push_bind(i64::from(limit));
         let rows = query.build().fetch_all(&self.pool).await?;
         rows.iter().map(run_from_row).collect()
@@ -454,6 +459,67 @@ impl PgStore {
         rows.iter()
             .map(|row| Ok((row.try_get("run_id")?, metric_from_row(row)?)))
             .collect()
+    }
+
+    pub async fn experiment_base_scenario(&self, id: &str) -> DbResult<Option<String>> {
+        Ok(
+            sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = $1")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?
+                .flatten(),
+        )
+    }
+
+    pub async fn metric_column_runs(
+        &self,
+        experiment_id: &str,
+        with_whole: bool,
+    ) -> DbResult<Vec<MetricColumnRun>> {
+        let rows = sqlx::query(
+            "SELECT id, label, controller, status, tags_json, scenario_patch_json, \
+               CASE WHEN scenario_patch_json IS NULL THEN (scenario_json::JSON -> 'seed')::TEXT END AS whole_seed, \
+               CASE WHEN scenario_patch_json IS NULL AND $1 THEN scenario_json END AS whole_scenario \
+             FROM runs WHERE experiment_id = $2 ORDER BY position, seq",
+        )
+        .bind(with_whole)
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(super::metric_column_run).collect()
+    }
+
+    pub async fn experiment_metric_values(
+        &self,
+        experiment_id: &str,
+        names: &[String],
+    ) -> DbResult<Vec<(String, MetricRow)>> {
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        self.experiment_metrics(experiment_id, &names).await
+    }
+
+    pub async fn metrics_of_experiment(
+        &self,
+        experiment_id: &str,
+        with_paper: bool,
+    ) -> DbResult<std::collections::HashMap<String, Vec<MetricRow>>> {
+        let rows = sqlx::query(
+            "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
+             WHERE r.experiment_id = $1 AND (m.units = 'si' OR $2)",
+        )
+        .bind(experiment_id)
+        .bind(with_paper)
+        .fetch_all(&self.pool)
+        .await?;
+        let mut by_run: std::collections::HashMap<String, Vec<MetricRow>> =
+            std::collections::HashMap::new();
+        for row in &rows {
+            by_run
+                .entry(row.try_get("run_id")?)
+                .or_default()
+                .push(metric_from_row(row)?);
+        }
+        Ok(by_run)
     }
 
     pub async fn trace_info(&self, run_id: &str) -> DbResult<Option<TraceInfo>> {

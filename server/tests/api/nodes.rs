@@ -107,7 +107,17 @@ async fn each_attempt_records_the_worker_that_took_it() {
     let run = second.wait_until_ended(&id).await;
     assert_eq!(run["status"], "done", "{run}");
     assert_eq!(run["worker"], "second");
-    assert_eq!(run["attempt_workers"], json!(["first", "second"]));
+    // One attempt per claim, oldest first (under load the first node may have lost and retaken
+    // its own lease before it died, which adds a "first").
+    let workers: Vec<&str> = run["attempt_workers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w.as_str().unwrap())
+        .collect();
+    assert_eq!(workers.first(), Some(&"first"), "{run}");
+    assert_eq!(workers.last(), Some(&"second"), "{run}");
+    assert_eq!(workers.len() as i64, run["attempts"].as_i64().unwrap(), "{run}");
     second.stop().await;
 }
 
