@@ -117,7 +117,11 @@ async fn each_attempt_records_the_worker_that_took_it() {
         .collect();
     assert_eq!(workers.first(), Some(&"first"), "{run}");
     assert_eq!(workers.last(), Some(&"second"), "{run}");
-    assert_eq!(workers.len() as i64, run["attempts"].as_i64().unwrap(), "{run}");
+    assert_eq!(
+        workers.len() as i64,
+        run["attempts"].as_i64().unwrap(),
+        "{run}"
+    );
     second.stop().await;
 }
 
