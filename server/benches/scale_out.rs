@@ -130,7 +130,7 @@ fn new_run(index: usize) -> NewRun {
         duration_s: 1.0,
         idempotency_key: None,
         request_hash: None,
-        keep_trace: false,
+        trace: rovlab_server::domain::TraceRetention::None,
     }
 }
 
@@ -160,6 +160,7 @@ async fn claim_latency(database: &Path) -> (f64, f64) {
                     progress: 1.0,
                     metrics: vec![],
                     trace: None,
+                    trace_decimation: 1,
                     series: vec![],
                 };
                 queue::finish(&store, &claim, &finished).await.unwrap();

@@ -18,6 +18,7 @@ use crate::api::serve::{self, ConnectionLimits};
 use crate::api::{self, auth, auth::Guard, auth::Tokens};
 use crate::config::Config;
 use crate::queue;
+use crate::result_writer::ResultWriter;
 use crate::run_control::StopReason;
 use crate::service::Service;
 use crate::storage::{FAULT_LOG_INTERVAL, Throttle, warn_fault};
@@ -274,9 +275,16 @@ impl Background {
     fn start(service: &Service) -> Self {
         let mut tasks = JoinSet::new();
         let (phase, phase_rx) = watch::channel(Phase::Running);
-        let context = worker_context(service);
+        let (results, writer) = ResultWriter::new(service.store().clone());
+        let context = worker_context(service, results);
         for index in 0..service.config().worker_count() {
             tasks.spawn(worker::run_worker(context.clone(), index, phase_rx.clone()));
+        }
+        drop(context);
+        // Ends when the last worker has ended and its last result is stored (an API-only node,
+        // `--workers 0`, has none: nothing to write).
+        if service.config().worker_count() > 0 {
+            tasks.spawn(writer);
         }
         tasks.spawn(reap_periodically(service.clone(), phase_rx.clone()));
         let relay = crate::relay::Relay {
@@ -434,7 +442,7 @@ async fn close_servers(mut servers: JoinSet<()>) {
 }
 
 /// The parts of the service the workers share with it.
-fn worker_context(service: &Service) -> WorkerContext {
+fn worker_context(service: &Service, results: ResultWriter) -> WorkerContext {
     WorkerContext {
         store: service.store().clone(),
         events: service.events().clone(),
@@ -444,6 +452,8 @@ fn worker_context(service: &Service) -> WorkerContext {
         lease: service.config().lease(),
         name: service.config().worker_name().into(),
         run_timeout: service.config().run_timeout(),
+        results,
+        workers: service.config().worker_count(),
     }
 }
 
@@ -494,10 +504,10 @@ async fn reap_once(service: &Service) {
     }
 }
 
-/// How often the WAL is copied into the database.
-const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(250);
+/// How often the WAL is checkpointed and freed pages returned.
+const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(200);
 
-/// Checkpoints the WAL off the writer connection until shutdown (see [`Store::checkpoint`]).
+/// Keeps the WAL and the database file their size until shutdown (see [`Store::maintain`]).
 async fn checkpoint_periodically(store: Store, mut phase: watch::Receiver<Phase>) {
     let mut tick = tokio::time::interval(CHECKPOINT_INTERVAL);
     loop {
@@ -505,7 +515,7 @@ async fn checkpoint_periodically(store: Store, mut phase: watch::Receiver<Phase>
             _ = tick.tick() => {}
             _ = phase.changed() => return,
         }
-        if let Err(error) = store.checkpoint().await {
+        if let Err(error) = store.maintain().await {
             warn_fault(
                 &CHECKPOINT_LOG,
                 store.health(),

@@ -14,6 +14,7 @@ pub mod fixtures;
 pub mod migrate_store;
 pub mod queue;
 pub mod relay;
+pub mod result_writer;
 pub mod run_control;
 pub mod scenario_patch;
 pub mod service;

@@ -13,8 +13,9 @@ use std::time::Duration;
 use sqlx::Row;
 
 use crate::clock::{new_id, now_ms};
-use crate::domain::{RunOutcome, RunStatus};
-use crate::store::{DbResult, MetricRow, Store, insert_trace};
+use crate::domain::{RunOutcome, RunStatus, TraceRetention};
+use crate::store::{DbResult, MetricRow, Store, insert_trace, trace_retention};
+use crate::trace_codec::{self, EncodedTrace};
 
 /// The SQLite store behind `$store`, or else the same call on the PostgreSQL one
 /// (`store/postgres_queue.rs`).
@@ -26,7 +27,6 @@ macro_rules! sqlite_or {
         };
     };
 }
-use crate::trace_codec::{self, EncodedTrace};
 
 /// A run held by a worker.
 #[derive(Debug, Clone, PartialEq)]
@@ -36,8 +36,8 @@ pub struct Claim {
     pub attempt: i64,
     pub scenario_json: String,
     pub duration_s: f64,
-    /// Store the trace with the result (false: metrics only).
-    pub keep_trace: bool,
+    /// How much of the trace to store with the result.
+    pub trace: TraceRetention,
 }
 
 /// A series reported with a run, encoded like trace chunks.
@@ -60,6 +60,8 @@ pub struct FinishedRun {
     pub progress: f64,
     pub metrics: Vec<MetricRow>,
     pub trace: Option<EncodedTrace>,
+    /// Every how many rows of the simulation one was kept in `trace` (1: all).
+    pub trace_decimation: u32,
     pub series: Vec<EncodedSeries>,
 }
 
@@ -93,7 +95,7 @@ fn lease_end(lease: Duration) -> i64 {
 
 /// Claims the oldest queued run, if any, as [`default_worker_name`].
 pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
-    claim_as(store, lease, &default_worker_name()).await
+    claim_beyond(store, lease, 0).await
 }
 
 /// `hostname:pid`: what a worker is called unless `--name` says otherwise.
@@ -109,21 +111,39 @@ pub fn default_worker_name() -> String {
     format!("{host}:{}", std::process::id())
 }
 
-/// Claims the oldest queued run, if any, recording `worker` as the one that runs this attempt.
-pub async fn claim_as(store: &Store, lease: Duration, worker: &str) -> DbResult<Option<Claim>> {
-    sqlite_or!(store, pg => pg.claim(lease, worker));
+/// Claims the oldest queued run when more than `keep_queued` runs are queued (so a busy worker
+/// taking its next run ahead leaves the last ones to idle workers), as [`default_worker_name`].
+pub async fn claim_beyond(
+    store: &Store,
+    lease: Duration,
+    keep_queued: usize,
+) -> DbResult<Option<Claim>> {
+    claim_beyond_as(store, lease, keep_queued, &default_worker_name()).await
+}
+
+/// [`claim_beyond`], recording `worker` as the one that runs this attempt.
+pub async fn claim_beyond_as(
+    store: &Store,
+    lease: Duration,
+    keep_queued: usize,
+    worker: &str,
+) -> DbResult<Option<Claim>> {
+    sqlite_or!(store, pg => pg.claim(lease, keep_queued, worker));
     let token = new_id("claim");
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let row = sqlx::query(
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
          started_ms = ?, progress = 0, worker = ? \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
-         RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace",
+         AND (SELECT COUNT(*) FROM (SELECT 1 FROM runs WHERE status = 'queued' LIMIT ?)) > ? \
+         RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace, trace_decimate",
     )
     .bind(&token)
     .bind(lease_end(lease))
     .bind(now_ms())
     .bind(worker)
+    .bind(keep_queued as i64 + 1)
+    .bind(keep_queued as i64)
     .fetch_optional(&mut *tx)
     .await?;
     let Some(row) = row else {
@@ -165,7 +185,7 @@ pub async fn claim_as(store: &Store, lease: Duration, worker: &str) -> DbResult<
         attempt: row.try_get("attempts")?,
         scenario_json,
         duration_s: row.try_get("duration_s")?,
-        keep_trace: row.try_get("keep_trace")?,
+        trace: trace_retention(row.try_get("keep_trace")?, row.try_get("trace_decimate")?),
     }))
 }
 
@@ -200,8 +220,29 @@ pub async fn renew(
 /// Ends a claimed run and stores its results, all in one transaction. Returns false (storing
 /// nothing) when the claim is no longer current.
 pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbResult<bool> {
-    sqlite_or!(store, pg => pg.finish(claim, finished));
+    Ok(finish_many(store, &[(claim, finished)]).await?[0])
+}
+
+/// Ends several claimed runs and stores their results in one transaction (a group commit: one
+/// `BEGIN IMMEDIATE` and one WAL commit for all). Per run, true when stored; false (nothing
+/// written for it) when its claim is no longer current. An error stores none of them.
+pub async fn finish_many(store: &Store, results: &[(&Claim, &FinishedRun)]) -> DbResult<Vec<bool>> {
+    sqlite_or!(store, pg => pg.finish_many(results));
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    let mut stored = Vec::with_capacity(results.len());
+    for (claim, finished) in results {
+        stored.push(write_finished(&mut tx, claim, finished).await?);
+    }
+    tx.commit().await?;
+    Ok(stored)
+}
+
+/// Ends one run inside the caller's transaction, when `claim` still holds it.
+async fn write_finished(
+    tx: &mut sqlx::SqliteConnection,
+    claim: &Claim,
+    finished: &FinishedRun,
+) -> DbResult<bool> {
     let updated = sqlx::query(
         "UPDATE runs SET status = ?, outcome = ?, outcome_time_s = ?, error = ?, wall_time_s = ?, progress = ?, \
          finished_ms = ?, claim_token = NULL, lease_expires_ms = NULL \
@@ -220,7 +261,6 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
     .await?
     .rows_affected();
     if updated != 1 {
-        tx.rollback().await?;
         return Ok(false);
     }
     // One multi-row INSERT per 200 metrics: the writer connection is shared by every submission.
@@ -237,7 +277,14 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
         insert.build().execute(&mut *tx).await?;
     }
     if let Some(trace) = &finished.trace {
-        insert_trace(&mut tx, &claim.run_id, trace, trace_codec::ENCODING).await?;
+        insert_trace(
+            &mut *tx,
+            &claim.run_id,
+            trace,
+            trace_codec::ENCODING,
+            finished.trace_decimation,
+        )
+        .await?;
     }
     for series in &finished.series {
         sqlx::query(
@@ -251,7 +298,6 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
         .execute(&mut *tx)
         .await?;
     }
-    tx.commit().await?;
     Ok(true)
 }
 

@@ -19,13 +19,14 @@ use rovlab_sim::experiment::channels::ChannelSet;
 use rovlab_sim::experiment::trace::Trace;
 use rovlab_sim::{Outcome, RunResult, Scenario, parse_scenario};
 
-use crate::domain::{RunOutcome, RunStatus};
+use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::queue::{self, Claim, EncodedSeries, FinishedRun, Renewal};
+use crate::result_writer::ResultWriter;
 use crate::run_control::{Registry, RunControl, StopReason};
 use crate::service::events::{EventBus, RunEvent};
 use crate::storage::{FAULT_LOG_INTERVAL, Throttle, fault_cause, warn_fault};
-use crate::store::{MetricRow, Store};
-use crate::telemetry::Telemetry;
+use crate::store::{DbResult, MetricRow, Store};
+use crate::telemetry::{Phase as RunPhase, Telemetry};
 use crate::trace_codec::{DEFAULT_CHUNK_ROWS, encode_chunk, encode_trace};
 
 /// What a worker needs of the rest of the server, and no more.
@@ -43,6 +44,10 @@ pub struct WorkerContext {
     pub name: Arc<str>,
     /// Wall-time limit of one run.
     pub run_timeout: Duration,
+    /// Where finished runs are stored (grouped into shared transactions).
+    pub results: ResultWriter,
+    /// Workers in the pool (a worker takes its next run ahead only beyond this many queued).
+    pub workers: usize,
 }
 
 /// The pool's phase, set by the application on shutdown.
@@ -67,18 +72,34 @@ static CLAIM_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
 static RENEW_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
 static STORE_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
 
-/// One worker: claims and runs until the phase leaves `Running`.
+/// One worker: claims and runs until the phase leaves `Running`. A run's result is stored while
+/// the worker simulates its next run (at most one result of each worker waits to be stored), so
+/// the cores simulate while the writer writes.
 pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::Receiver<Phase>) {
+    let mut storing: Option<tokio::task::JoinHandle<()>> = None;
+    let mut next: Option<Prefetched> = None;
     loop {
         if *phase.borrow() != Phase::Running {
             break;
         }
-        match queue::claim_as(&context.store, context.lease, &context.name).await {
+        let claimed = match next.take() {
+            Some(prefetched) => match still_held(&context, prefetched).await {
+                Some(claim) => Ok(Some(claim)),
+                None => timed_claim(&context, 0).await,
+            },
+            None => timed_claim(&context, 0).await,
+        };
+        match claimed {
             Ok(Some(claim)) => {
                 let span = info_span!("run", run_id = %claim.run_id, attempt = claim.attempt, worker = index);
                 let started = Instant::now();
-                execute(&context, claim).instrument(span).await;
-                context.telemetry.run_executed(started.elapsed());
+                let (store, prefetched) = tokio::join!(
+                    execute(&context, Arc::new(claim), started).instrument(span),
+                    prefetch(&context, &phase),
+                );
+                next = prefetched;
+                wait_stored(storing.take()).await;
+                storing = store;
             }
             Ok(None) => {
                 tokio::select! {
@@ -93,6 +114,78 @@ pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::
             }
         }
     }
+    if let Some(prefetched) = next
+        && let Err(error) = queue::release(&context.store, &prefetched.claim).await
+    {
+        warn!(%error, "handing a run taken ahead back failed; its lease will expire");
+    }
+    wait_stored(storing).await;
+}
+
+/// A run claimed while the worker simulated the one before.
+struct Prefetched {
+    claim: Claim,
+    at: Instant,
+}
+
+/// Claims a run (when more than `keep_queued` are queued), counting the time as the claim phase.
+async fn timed_claim(context: &WorkerContext, keep_queued: usize) -> DbResult<Option<Claim>> {
+    let claiming = Instant::now();
+    let claimed =
+        queue::claim_beyond_as(&context.store, context.lease, keep_queued, &context.name).await;
+    if let Ok(Some(_)) = &claimed {
+        context.telemetry.phase(RunPhase::Claim, claiming.elapsed());
+    }
+    claimed
+}
+
+/// Takes the next run while this one simulates, so the claim's transaction is off the critical
+/// path; only while more runs are queued than there are workers, so the last ones go to idle
+/// workers rather than wait behind a busy one.
+async fn prefetch(context: &WorkerContext, phase: &watch::Receiver<Phase>) -> Option<Prefetched> {
+    if *phase.borrow() != Phase::Running {
+        return None;
+    }
+    match timed_claim(context, context.workers).await {
+        Ok(Some(claim)) => Some(Prefetched {
+            claim,
+            at: Instant::now(),
+        }),
+        Ok(None) => None,
+        Err(error) => {
+            warn_fault(&CLAIM_LOG, context.store.health(), "claiming a run", &error);
+            None
+        }
+    }
+}
+
+/// A prefetched claim, its lease renewed if a third of it has passed; `None` when it was lost.
+async fn still_held(context: &WorkerContext, prefetched: Prefetched) -> Option<Claim> {
+    if prefetched.at.elapsed() < context.lease / 3 {
+        return Some(prefetched.claim);
+    }
+    match queue::renew(&context.store, &prefetched.claim, context.lease, 0.0).await {
+        Ok(Renewal::Renewed { .. }) => Some(prefetched.claim),
+        Ok(Renewal::Lost) => None,
+        Err(error) => {
+            warn_fault(
+                &RENEW_LOG,
+                context.store.health(),
+                "renewing a lease",
+                &error,
+            );
+            None
+        }
+    }
+}
+
+async fn wait_stored(storing: Option<tokio::task::JoinHandle<()>>) {
+    if let Some(Err(error)) = match storing {
+        Some(handle) => Some(handle.await),
+        None => None,
+    } {
+        warn!(%error, "storing a result panicked; its lease will expire and it will rerun");
+    }
 }
 
 /// What the simulation thread hands back.
@@ -100,6 +193,8 @@ struct Simulated {
     result: Result<RunResult, String>,
     wall_time: Duration,
     encoded: Option<FinishedRun>,
+    /// Time spent encoding the result after the simulation.
+    encode_time: Duration,
 }
 
 /// What becomes of a run once its simulation thread has ended.
@@ -112,14 +207,27 @@ enum Settled {
     Discard,
 }
 
-/// Runs one claimed run to its end and stores the result (or hands the run back).
-async fn execute(context: &WorkerContext, claim: Claim) {
+/// Runs one claimed run to its end (begun at `started`) and starts storing the result, returning
+/// that task (or hands the run back, or drops it).
+async fn execute(
+    context: &WorkerContext,
+    claim: Arc<Claim>,
+    started: Instant,
+) -> Option<tokio::task::JoinHandle<()>> {
     let control = context.running.insert(&claim.run_id);
     context.events.publish(running_event(&claim, 0.0));
     info!("run started");
     let mut lease_until = Instant::now() + context.lease;
     let simulation = spawn_simulation(context, &claim, control.clone());
     let joined = renew_until_done(context, &claim, &control, simulation, &mut lease_until).await;
+    if let Ok(simulated) = &joined {
+        context
+            .telemetry
+            .phase(RunPhase::Simulate, simulated.wall_time);
+        context
+            .telemetry
+            .phase(RunPhase::Encode, simulated.encode_time);
+    }
     match settle(joined, &control) {
         Settled::Discard => warn!("lease lost: the result is discarded"),
         Settled::HandBack => match queue::release(&context.store, &claim).await {
@@ -129,10 +237,21 @@ async fn execute(context: &WorkerContext, claim: Claim) {
             }
         },
         Settled::Store(finished) => {
-            store_until_lease_ends(context, &claim, &finished, &control, lease_until).await
+            let context = context.clone();
+            let store = async move {
+                let storing = Instant::now();
+                let finished = Arc::new(finished);
+                store_until_lease_ends(&context, &claim, finished, &control, lease_until).await;
+                context.telemetry.phase(RunPhase::Store, storing.elapsed());
+                context.running.remove(&claim.run_id);
+                context.telemetry.run_executed(started.elapsed());
+            };
+            return Some(tokio::spawn(store.in_current_span()));
         }
     }
     context.running.remove(&claim.run_id);
+    context.telemetry.run_executed(started.elapsed());
+    None
 }
 
 /// A `running` event of `claim` at `progress` (0 to 1).
@@ -158,7 +277,7 @@ fn spawn_simulation(
     let run_id = claim.run_id.clone();
     let time_limit = context.run_timeout;
     let duration_s = claim.duration_s;
-    let keep_trace = claim.keep_trace;
+    let trace = claim.trace;
     let span = tracing::Span::current();
     tokio::task::spawn_blocking(move || {
         let _span = span.enter();
@@ -169,10 +288,7 @@ fn spawn_simulation(
             &events,
             &run_id,
             time_limit,
-            Encoding {
-                duration_s,
-                keep_trace,
-            },
+            Encoding { duration_s, trace },
         )
     })
 }
@@ -180,8 +296,8 @@ fn spawn_simulation(
 /// What the stored result needs beside the simulation's output.
 struct Encoding {
     duration_s: f64,
-    /// Encode the trace (false: metrics and series only).
-    keep_trace: bool,
+    /// How much of the trace to encode (none: metrics and series only).
+    trace: TraceRetention,
 }
 
 /// Simulates a stored scenario, publishing progress and stopping when `control` says so, then
@@ -205,6 +321,7 @@ fn simulate(
         Err(error) => Err(format!("the stored scenario is invalid: {error}")),
     };
     let wall_time = started.elapsed();
+    let encoding_started = Instant::now();
     let encoded = result
         .as_ref()
         .ok()
@@ -223,6 +340,7 @@ fn simulate(
         result,
         wall_time,
         encoded,
+        encode_time: encoding_started.elapsed(),
     }
 }
 
@@ -365,15 +483,15 @@ fn panic_message(join_error: JoinError) -> String {
 /// counting the attempt. The cause shows in the run's `error` while it lasts.
 async fn store_until_lease_ends(
     context: &WorkerContext,
-    claim: &Claim,
-    finished: &FinishedRun,
+    claim: &Arc<Claim>,
+    finished: Arc<FinishedRun>,
     control: &RunControl,
     mut lease_until: Instant,
 ) {
     let mut wait = STORE_RETRY_FIRST;
     loop {
-        let error = match queue::finish(&context.store, claim, finished).await {
-            Ok(stored) => return announce_stored(context, claim, finished, stored),
+        let error = match context.results.store(claim.clone(), finished.clone()).await {
+            Ok(stored) => return announce_stored(context, claim, &finished, stored),
             Err(error) => error,
         };
         let cause = fault_cause(&error).unwrap_or_else(|| error.to_string());
@@ -451,6 +569,7 @@ fn failed(error: String, wall_time: Duration) -> FinishedRun {
         progress: 0.0,
         metrics: Vec::new(),
         trace: None,
+        trace_decimation: 1,
         series: Vec::new(),
     }
 }
@@ -525,13 +644,14 @@ fn encode_result(
                 value: Some(*value),
             }),
     );
-    let trace = encoding.keep_trace.then(|| {
-        encode_trace(
-            &result.trace.columns,
-            &result.trace.data,
-            DEFAULT_CHUNK_ROWS,
-            &derivable_channels(scenario, &result.trace),
-        )
+    let stride = encoding.trace.stride();
+    let trace = stride.map(|stride| {
+        let derived = derivable_channels(scenario, &result.trace);
+        let columns = &result.trace.columns;
+        match decimated(&result.trace.data, stride) {
+            None => encode_trace(columns, &result.trace.data, DEFAULT_CHUNK_ROWS, &derived),
+            Some(data) => encode_trace(columns, &data, DEFAULT_CHUNK_ROWS, &derived),
+        }
     });
     let series = result
         .series
@@ -552,6 +672,18 @@ fn encode_result(
         progress,
         metrics,
         trace,
+        trace_decimation: stride.unwrap_or(1),
         series,
     }
+}
+
+/// Rows 0, k, 2k, ... of every channel, or `None` when every row is kept (k = 1). The derived
+/// channels are functions of their row, so they are rebuilt from the kept rows exactly.
+fn decimated(data: &[Vec<f64>], stride: u32) -> Option<Vec<Vec<f64>>> {
+    let stride = usize::try_from(stride).ok().filter(|k| *k > 1)?;
+    Some(
+        data.iter()
+            .map(|values| values.iter().step_by(stride).copied().collect())
+            .collect(),
+    )
 }

@@ -46,6 +46,9 @@ pub struct RunView {
     pub worker: Option<String>,
     /// The worker of each attempt, oldest first.
     pub attempt_workers: Vec<String>,
+    /// How much of the trace is stored: `"full"`, `{"decimate": k}` or `"none"`.
+    #[schema(value_type = crate::domain::TraceRetention)]
+    pub trace: crate::domain::TraceRetention,
 }
 
 /// A run in a listing: a [`RunView`] without the scenario (which can be megabytes; read it from

@@ -118,6 +118,31 @@ impl Store {
         }
     }
 
+    /// Keeps the store its size: on SQLite checkpoints the WAL and returns freed pages
+    /// (`maintenance.rs`); PostgreSQL checkpoints and autovacuums on its own.
+    pub async fn maintain(&self) -> DbResult<super::Maintenance> {
+        match self {
+            Store::Sqlite(store) => store.maintain().await,
+            Store::Postgres(_) => Ok(super::Maintenance::default()),
+        }
+    }
+
+    /// Bytes of the WAL file (SQLite; 0 on PostgreSQL, whose files are the server's).
+    pub fn wal_bytes(&self) -> u64 {
+        match self {
+            Store::Sqlite(store) => store.wal_bytes(),
+            Store::Postgres(_) => 0,
+        }
+    }
+
+    /// Bytes of the database file (SQLite; 0 on PostgreSQL).
+    pub fn database_bytes(&self) -> u64 {
+        match self {
+            Store::Sqlite(store) => store.database_bytes(),
+            Store::Postgres(_) => 0,
+        }
+    }
+
     /// The backend's name, for logs and `/metrics`.
     pub fn backend(&self) -> &'static str {
         match self {

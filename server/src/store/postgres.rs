@@ -39,11 +39,11 @@ pub struct PgStore {
 
 pub(super) const RUN_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms, worker";
+     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate, worker";
 
 const RUN_SUMMARY_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, '' AS scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms, worker";
+     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate, worker";
 
 const RUN_SCENARIO_COLUMNS: &str = "scenario_patch_json, \
      (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json";
@@ -83,6 +83,7 @@ pub(super) fn run_from_row(row: &PgRow) -> DbResult<RunRecord> {
         finished_ms: row.try_get("finished_ms")?,
         worker: row.try_get("worker")?,
         attempt_workers: Vec::new(),
+        trace: super::trace_retention(row.try_get("keep_trace")?, row.try_get("trace_decimate")?),
     })
 }
 
@@ -237,8 +238,9 @@ impl PgStore {
             let seq: i64 = sqlx::query_scalar(
                 "INSERT INTO runs (id, experiment_id, position, label, name, tags_json, controller, controller_key, \
                  scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, created_ms, \
-                 scenario_patch_json, client, keep_trace) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18) RETURNING seq",
+                 scenario_patch_json, client, keep_trace, trace_decimate) \
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19) \
+                 RETURNING seq",
             )
             .bind(&run.id)
             .bind(experiment.map(|e| e.id.as_str()))
@@ -261,7 +263,8 @@ impl PgStore {
             .bind(now)
             .bind(patch)
             .bind(options.client)
-            .bind(run.keep_trace)
+            .bind(run.trace.stride().is_some())
+            .bind(run.trace.stride().map_or(1, i64::from))
             .fetch_one(&mut *tx)
             .await?;
             insert_tags(&mut tx, seq, &run.tags).await?;
@@ -723,10 +726,11 @@ pub(crate) async fn insert_trace(
     run_id: &str,
     trace: &EncodedTrace,
     encoding: &str,
+    decimation: u32,
 ) -> DbResult<()> {
     sqlx::query(
-        "INSERT INTO traces (run_id, columns_json, derived_json, row_count, chunk_rows, encoding, raw_bytes, stored_bytes) \
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
+        "INSERT INTO traces (run_id, columns_json, derived_json, row_count, chunk_rows, encoding, raw_bytes, stored_bytes, decimation) \
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(run_id)
     .bind(serde_json::to_string(&trace.columns).unwrap_or_else(|_| "[]".into()))
@@ -736,6 +740,7 @@ pub(crate) async fn insert_trace(
     .bind(encoding)
     .bind(trace.raw_bytes() as i64)
     .bind(trace.stored_bytes() as i64)
+    .bind(i64::from(decimation))
     .execute(&mut *tx)
     .await?;
     for batch in trace.chunks.chunks(100) {

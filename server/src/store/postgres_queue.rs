@@ -24,14 +24,22 @@ fn lease_end(lease: Duration) -> i64 {
 }
 
 impl PgStore {
-    pub async fn claim(&self, lease: Duration, worker: &str) -> DbResult<Option<Claim>> {
+    /// Claims the oldest queued run when more than `keep_queued` are queued (see
+    /// [`crate::queue::claim_beyond`]).
+    pub async fn claim(
+        &self,
+        lease: Duration,
+        keep_queued: usize,
+        worker: &str,
+    ) -> DbResult<Option<Claim>> {
         let token = new_id("claim");
         // The attempt's row is written by the same statement (a data-modifying CTE).
         let row = sqlx::query(
             "WITH claimed AS (UPDATE runs SET status = 'running', claim_token = $1, lease_expires_ms = $2, \
              attempts = attempts + 1, started_ms = $3, progress = 0, worker = $4 \
              WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED) \
-             RETURNING id, attempts, scenario_json, scenario_patch_json, duration_s, keep_trace, \
+             AND (SELECT COUNT(*) FROM (SELECT 1 FROM runs WHERE status = 'queued' LIMIT $5) AS queued) > $6 \
+             RETURNING id, attempts, scenario_json, scenario_patch_json, duration_s, keep_trace, trace_decimate, \
              (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json), \
              attempt AS (INSERT INTO run_attempts (run_id, attempt, worker, claimed_ms) \
              SELECT id, attempts, $4, $3 FROM claimed) \
@@ -41,6 +49,8 @@ impl PgStore {
         .bind(lease_end(lease))
         .bind(now_ms())
         .bind(worker)
+        .bind(keep_queued as i64 + 1)
+        .bind(keep_queued as i64)
         .fetch_optional(self.pool())
         .await?;
         let Some(row) = row else {
@@ -53,7 +63,10 @@ impl PgStore {
             attempt: row.try_get("attempts")?,
             scenario_json,
             duration_s: row.try_get("duration_s")?,
-            keep_trace: row.try_get("keep_trace")?,
+            trace: crate::store::trace_retention(
+                row.try_get("keep_trace")?,
+                row.try_get("trace_decimate")?,
+            ),
         }))
     }
 
@@ -74,58 +87,15 @@ impl PgStore {
         })
     }
 
-    pub async fn finish(&self, claim: &Claim, finished: &FinishedRun) -> DbResult<bool> {
+    /// Ends several claimed runs in one transaction (see [`crate::queue::finish_many`]).
+    pub async fn finish_many(&self, results: &[(&Claim, &FinishedRun)]) -> DbResult<Vec<bool>> {
         let mut tx = self.pool().begin().await?;
-        let updated = sqlx::query(
-            "UPDATE runs SET status = $1, outcome = $2, outcome_time_s = $3, error = $4, wall_time_s = $5, progress = $6, \
-             finished_ms = $7, claim_token = NULL, lease_expires_ms = NULL \
-             WHERE id = $8 AND claim_token = $9 AND status = 'running'",
-        )
-        .bind(finished.status.as_str())
-        .bind(finished.outcome.map(RunOutcome::as_str))
-        .bind(finished.outcome_time_s)
-        .bind(&finished.error)
-        .bind(finished.wall_time_s)
-        .bind(finished.progress)
-        .bind(now_ms())
-        .bind(&claim.run_id)
-        .bind(&claim.token)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        if updated != 1 {
-            tx.rollback().await?;
-            return Ok(false);
-        }
-        for batch in finished.metrics.chunks(200) {
-            let mut insert =
-                QueryBuilder::<Postgres>::new("INSERT INTO metrics (run_id, units, name, value) ");
-            insert.push_values(batch, |mut row, metric| {
-                row.push_bind(claim.run_id.clone())
-                    .push_bind(if metric.paper { "paper" } else { "si" })
-                    .push_bind(metric.name.clone())
-                    // A NaN is stored as NULL, as SQLite does.
-                    .push_bind(metric.value.filter(|value| !value.is_nan()));
-            });
-            insert.build().execute(&mut *tx).await?;
-        }
-        if let Some(trace) = &finished.trace {
-            insert_trace(&mut tx, &claim.run_id, trace, trace_codec::ENCODING).await?;
-        }
-        for series in &finished.series {
-            sqlx::query(
-                "INSERT INTO run_series (run_id, name, points, time, value) VALUES ($1, $2, $3, $4, $5)",
-            )
-            .bind(&claim.run_id)
-            .bind(&series.name)
-            .bind(series.points as i64)
-            .bind(&series.time)
-            .bind(&series.value)
-            .execute(&mut *tx)
-            .await?;
+        let mut stored = Vec::with_capacity(results.len());
+        for (claim, finished) in results {
+            stored.push(write_finished(&mut tx, claim, finished).await?);
         }
         tx.commit().await?;
-        Ok(true)
+        Ok(stored)
     }
 
     pub async fn release(&self, claim: &Claim) -> DbResult<bool> {
@@ -221,6 +191,63 @@ impl PgStore {
             .fetch_one(self.pool())
             .await
     }
+}
+
+/// Ends one run inside the caller's transaction, when `claim` still holds it.
+async fn write_finished(
+    tx: &mut sqlx::PgConnection,
+    claim: &Claim,
+    finished: &FinishedRun,
+) -> DbResult<bool> {
+    let updated = sqlx::query(
+        "UPDATE runs SET status = $1, outcome = $2, outcome_time_s = $3, error = $4, wall_time_s = $5, progress = $6, \
+         finished_ms = $7, claim_token = NULL, lease_expires_ms = NULL \
+         WHERE id = $8 AND claim_token = $9 AND status = 'running'",
+    )
+    .bind(finished.status.as_str())
+    .bind(finished.outcome.map(RunOutcome::as_str))
+    .bind(finished.outcome_time_s)
+    .bind(&finished.error)
+    .bind(finished.wall_time_s)
+    .bind(finished.progress)
+    .bind(now_ms())
+    .bind(&claim.run_id)
+    .bind(&claim.token)
+    .execute(&mut *tx)
+    .await?
+    .rows_affected();
+    if updated != 1 {
+        return Ok(false);
+    }
+    for batch in finished.metrics.chunks(200) {
+        let mut insert =
+            QueryBuilder::<Postgres>::new("INSERT INTO metrics (run_id, units, name, value) ");
+        insert.push_values(batch, |mut row, metric| {
+            row.push_bind(claim.run_id.clone())
+                .push_bind(if metric.paper { "paper" } else { "si" })
+                .push_bind(metric.name.clone())
+                // A NaN is stored as NULL, as SQLite does.
+                .push_bind(metric.value.filter(|value| !value.is_nan()));
+        });
+        insert.build().execute(&mut *tx).await?;
+    }
+    if let Some(trace) = &finished.trace {
+        let decimation = finished.trace_decimation;
+        insert_trace(tx, &claim.run_id, trace, trace_codec::ENCODING, decimation).await?;
+    }
+    for series in &finished.series {
+        sqlx::query(
+            "INSERT INTO run_series (run_id, name, points, time, value) VALUES ($1, $2, $3, $4, $5)",
+        )
+        .bind(&claim.run_id)
+        .bind(&series.name)
+        .bind(series.points as i64)
+        .bind(&series.time)
+        .bind(&series.value)
+        .execute(&mut *tx)
+        .await?;
+    }
+    Ok(true)
 }
 
 /// Wakes workers listening on [`QUEUED_CHANNEL`] when the transaction commits.
