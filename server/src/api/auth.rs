@@ -388,6 +388,9 @@ mod tests {
         let mut with_tokens = config("correct-horse-battery");
         with_tokens.listen = "0.0.0.0:8080".parse().unwrap();
         let tokens = Tokens::load(&with_tokens).unwrap();
+        // Tokens in plaintext on a public address: only when told (or over TLS).
+        assert!(check_exposure(&with_tokens, &tokens).is_err());
+        with_tokens.allow_plaintext_public = true;
         assert!(check_exposure(&with_tokens, &tokens).is_ok());
     }
 }
