@@ -104,8 +104,7 @@ async fn a_run_without_a_trace_keeps_its_metrics_and_its_trace_routes_say_why() 
             ..Default::default()
         })
         .await
-        .err()
-        .expect("refused");
+        .expect_err("refused");
     assert_eq!(status.code(), tonic::Code::FailedPrecondition, "{status:?}");
 }
 
