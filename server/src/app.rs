@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
+use axum::response::IntoResponse;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinSet;
@@ -34,6 +35,7 @@ pub struct Application {
     tokens: Tokens,
     listener: TcpListener,
     grpc_listener: Option<TcpListener>,
+    tls: Option<tokio_rustls::TlsAcceptor>,
 }
 
 impl Application {
@@ -42,6 +44,7 @@ impl Application {
         config.validate().map_err(anyhow::Error::msg)?;
         let tokens = Tokens::load(&config)?;
         auth::check_exposure(&config, &tokens)?;
+        let tls = api::tls::acceptor(&config)?;
         let listener = bind(config.listen).await?;
         let grpc_listener = match config.grpc_listen {
             Some(address) => Some(bind(address).await?),
@@ -52,6 +55,7 @@ impl Application {
             tokens,
             listener,
             grpc_listener,
+            tls,
         })
     }
 
@@ -80,6 +84,7 @@ impl Application {
             tokens,
             listener,
             grpc_listener,
+            tls,
         } = self;
         log_access(&config, &tokens);
         let guard = Guard::new(&config, tokens);
@@ -87,7 +92,12 @@ impl Application {
         let mut background = Background::start(&service);
         let grpc = api::grpc_services(service.clone()).await?;
         let (stop, stop_rx) = watch::channel(false);
-        let servers = serve_all(&service, &grpc, guard, listener, grpc_listener, stop_rx)?;
+        let listeners = Listeners {
+            main: listener,
+            grpc: grpc_listener,
+            tls,
+        };
+        let servers = serve_all(&service, &grpc, guard, listeners, stop_rx)?;
 
         let ending = background.supervise(shutdown).await;
         if let Ending::TaskDied(cause) = &ending {
@@ -134,7 +144,12 @@ fn log_access(config: &Config, tokens: &Tokens) {
 async fn open_service(config: &Config) -> anyhow::Result<Service> {
     let store = Store::open(&config.database, config.read_connections)
         .await
-        .with_context(|| format!("opening the database {}", config.database.display()))?;
+        .with_context(|| {
+            format!(
+                "opening the database {}",
+                crate::store::Location::parse(&config.database).redacted()
+            )
+        })?;
     let reaped = queue::reap_expired(&store, config.max_attempts)
         .await
         .context("re-queueing expired leases")?;
@@ -148,6 +163,96 @@ async fn open_service(config: &Config) -> anyhow::Result<Service> {
     let service = Service::new(store, config.clone());
     service.telemetry().runs_requeued(reaped.requeued.len());
     Ok(service)
+}
+
+/// A worker-only node (`rovlab-server worker`): workers, the lease reaper and the cross-node
+/// relay on a shared PostgreSQL store, and no API port; Prometheus metrics on `metrics_listen`
+/// when given. It shuts down like the API node: SIGTERM lets running runs finish within the grace
+/// period, then hands the rest back to the queue.
+pub async fn run_worker_node(
+    config: Config,
+    metrics_listen: Option<SocketAddr>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    config.validate().map_err(anyhow::Error::msg)?;
+    let location = crate::store::Location::parse(&config.database);
+    if !location.is_shared() {
+        anyhow::bail!(
+            "a worker-only node needs a shared PostgreSQL store (--database postgres://...); {} \
+             is a SQLite file, which only the one host that owns it can use: run `rovlab-server` \
+             (API and workers) there instead",
+            location.redacted()
+        );
+    }
+    if config.worker_count() == 0 {
+        anyhow::bail!("--workers must be at least 1 on a worker-only node");
+    }
+    let metrics = match metrics_listen {
+        Some(address) => Some(bind(address).await?),
+        None => None,
+    };
+    let service = open_service(&config).await?;
+    let mut background = Background::start(&service);
+    let (stop, stop_rx) = watch::channel(false);
+    let mut servers = JoinSet::new();
+    if let Some(listener) = metrics {
+        info!(address = %listener.local_addr()?, "serving Prometheus metrics");
+        let limits = ConnectionLimits::from_config(&config);
+        let router = metrics_router(service.clone());
+        servers.spawn(serve::serve(listener, router, limits, None, stop_rx));
+    }
+    info!(
+        workers = config.worker_count(),
+        name = %config.worker_name(),
+        database = %location.redacted(),
+        "worker node running"
+    );
+    let ending = background.supervise(shutdown).await;
+    if let Ending::TaskDied(cause) = &ending {
+        error!(%cause, "a background task died: shutting down");
+    }
+    info!(
+        "shutting down: no new work; running runs get {:?}",
+        config.shutdown_grace()
+    );
+    service.stop_accepting();
+    let _ = stop.send(true);
+    background.drain(&service).await;
+    close_servers(servers).await;
+    service.store().close().await;
+    info!("stopped");
+    match ending {
+        Ending::Signal => Ok(()),
+        Ending::TaskDied(cause) => Err(anyhow::anyhow!("a background task died: {cause}")),
+    }
+}
+
+/// `/metrics` alone, for a worker node.
+fn metrics_router(service: Service) -> axum::Router {
+    axum::Router::new()
+        .route(
+            "/metrics",
+            axum::routing::get(
+                |axum::extract::State(service): axum::extract::State<Service>| async move {
+                    match service.prometheus().await {
+                        Ok(text) => (
+                            [(
+                                axum::http::header::CONTENT_TYPE,
+                                "text/plain; version=0.0.4; charset=utf-8",
+                            )],
+                            text,
+                        )
+                            .into_response(),
+                        Err(error) => (
+                            axum::http::StatusCode::SERVICE_UNAVAILABLE,
+                            error.to_string(),
+                        )
+                            .into_response(),
+                    }
+                },
+            ),
+        )
+        .with_state(service)
 }
 
 /// Why serving ended.
@@ -176,9 +281,19 @@ impl Background {
             tasks.spawn(worker::run_worker(context.clone(), index, phase_rx.clone()));
         }
         drop(context);
-        // Ends when the last worker has ended and its last result is stored.
-        tasks.spawn(writer);
+        // Ends when the last worker has ended and its last result is stored (an API-only node,
+        // `--workers 0`, has none: nothing to write).
+        if service.config().worker_count() > 0 {
+            tasks.spawn(writer);
+        }
         tasks.spawn(reap_periodically(service.clone(), phase_rx.clone()));
+        let relay = crate::relay::Relay {
+            store: service.store().clone(),
+            events: service.events().clone(),
+            running: service.running().clone(),
+            work: service.work_signal().clone(),
+        };
+        tasks.spawn(relay.run(phase_rx.clone()));
         tasks.spawn(checkpoint_periodically(
             service.store().clone(),
             phase_rx.clone(),
@@ -259,15 +374,27 @@ fn layered(router: axum::Router, guard: &Arc<Guard>) -> axum::Router {
         )
 }
 
-/// Starts serving REST and gRPC on `listener`, and gRPC alone on `grpc_listener`, until `stop`.
+/// The bound listeners and the TLS they serve with (none: plaintext).
+struct Listeners {
+    main: TcpListener,
+    grpc: Option<TcpListener>,
+    tls: Option<tokio_rustls::TlsAcceptor>,
+}
+
+/// Starts serving REST and gRPC on the main listener, and gRPC alone on the gRPC one, until
+/// `stop`.
 fn serve_all(
     service: &Service,
     grpc: &api::GrpcServices,
     guard: Arc<Guard>,
-    listener: TcpListener,
-    grpc_listener: Option<TcpListener>,
+    listeners: Listeners,
     stop: watch::Receiver<bool>,
 ) -> anyhow::Result<JoinSet<()>> {
+    let Listeners {
+        main: listener,
+        grpc: grpc_listener,
+        tls,
+    } = listeners;
     let config = service.config();
     let limits = ConnectionLimits::from_config(config);
     let router = layered(
@@ -282,15 +409,22 @@ fn serve_all(
     info!(
         address = %listener.local_addr()?,
         workers = config.worker_count(),
-        database = %config.database.display(),
+        database = %crate::store::Location::parse(&config.database).redacted(),
+        tls = tls.is_some(),
         "serving REST and gRPC"
     );
     let mut servers = JoinSet::new();
-    servers.spawn(serve::serve(listener, router, limits, stop.clone()));
+    servers.spawn(serve::serve(
+        listener,
+        router,
+        limits,
+        tls.clone(),
+        stop.clone(),
+    ));
     if let Some(grpc_listener) = grpc_listener {
         info!(address = %grpc_listener.local_addr()?, "serving gRPC");
         let grpc_router = layered(grpc.router.clone(), &guard);
-        servers.spawn(serve::serve(grpc_listener, grpc_router, limits, stop));
+        servers.spawn(serve::serve(grpc_listener, grpc_router, limits, tls, stop));
     }
     Ok(servers)
 }
@@ -316,6 +450,7 @@ fn worker_context(service: &Service, results: ResultWriter) -> WorkerContext {
         telemetry: service.telemetry().clone(),
         work: service.work_signal().clone(),
         lease: service.config().lease(),
+        name: service.config().worker_name().into(),
         run_timeout: service.config().run_timeout(),
         results,
         workers: service.config().worker_count(),

@@ -7,7 +7,7 @@ use sqlx::{QueryBuilder, Sqlite};
 use rovlab_sim::experiment::metrics::MetricsAccumulator;
 use rovlab_sim::experiment::presets::suite;
 
-use crate::store::{Store, controller_key};
+use crate::store::{SqliteStore, Store, controller_key};
 
 /// What to generate.
 #[derive(Debug, Clone)]
@@ -95,6 +95,10 @@ pub async fn insert_fixture(store: &Store, spec: &FixtureSpec) -> anyhow::Result
         rare_tag: "rare".into(),
         common_tag: "fixture".into(),
     };
+    // Bulk rows through SQLite's writer: the query benchmark and plan test are about SQLite.
+    let Store::Sqlite(store) = store else {
+        anyhow::bail!("query fixtures are written to a SQLite store");
+    };
     let writer = store.writer();
     let mut experiments = vec![(
         fixture.large_experiment_id.clone(),
@@ -173,7 +177,7 @@ pub async fn insert_fixture(store: &Store, spec: &FixtureSpec) -> anyhow::Result
 }
 
 async fn insert_batch(
-    store: &Store,
+    store: &SqliteStore,
     runs: &[SyntheticRun],
     scenarios: &[(String, String)],
     metric_names: &[(&'static str, String)],

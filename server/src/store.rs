@@ -1,7 +1,9 @@
-//! The SQLite database: connections, migrations, and the rows of runs, experiments, metrics and
-//! traces. The queue's state transitions live in [`crate::queue`].
+//! The store: runs, experiments, metrics and traces, behind one interface ([`Store`]) with two
+//! backends, SQLite (this file, the embedded default) and PostgreSQL ([`PgStore`], for several
+//! hosts); `--database` picks one ([`Location`]). The queue's state transitions live in
+//! [`crate::queue`] (SQLite) and `postgres_queue` (PostgreSQL).
 //!
-//! WAL mode with a busy timeout; every write goes through one writer connection (SQLite allows one
+//! The SQLite backend: WAL mode with a busy timeout; every write goes through one writer connection (SQLite allows one
 //! writer at a time anyway, and a single connection turns lock contention into queueing inside the
 //! pool), and write transactions start with `BEGIN IMMEDIATE` so they take the write lock up front
 //! instead of failing with SQLITE_BUSY half-way. Reads use a separate pool.
@@ -20,18 +22,26 @@ pub use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::storage::StorageHealth;
 use crate::trace_codec::EncodedTrace;
 
+mod backend;
 mod edits;
 mod maintenance;
+mod postgres;
+mod postgres_edits;
+mod postgres_queue;
 mod probe;
+pub use backend::{Location, Store};
 pub use edits::{DeletedRun, Patch};
 pub use maintenance::{JOURNAL_SIZE_LIMIT_BYTES, Maintenance, WAL_RESTART_BYTES, wal_path};
+pub use postgres::PgStore;
+pub use postgres_queue::QUEUED_CHANNEL;
 
 pub type DbResult<T> = Result<T, sqlx::Error>;
 
-static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/sqlite");
 
+/// The SQLite backend of [`Store`].
 #[derive(Clone)]
-pub struct Store {
+pub struct SqliteStore {
     writer: SqlitePool,
     reader: SqlitePool,
     checkpointer: SqlitePool,
@@ -65,18 +75,22 @@ pub struct RunRecord {
     pub created_ms: i64,
     pub started_ms: Option<i64>,
     pub finished_ms: Option<i64>,
+    /// The worker that claimed the run last (`None` before its first claim).
+    pub worker: Option<String>,
+    /// The worker of each attempt, oldest first; empty in listings.
+    pub attempt_workers: Vec<String>,
     /// How much of its trace the run stores (or stored) when it ends.
     pub trace: TraceRetention,
 }
 
 const RUN_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate";
+     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate, worker";
 
 /// [`RUN_COLUMNS`] without the scenario: what listings read.
 const RUN_SUMMARY_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, '' AS scenario_json, \
      scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate";
+     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate, worker";
 
 /// A run's scenario, with the patch and its batch's base when it is stored as one.
 const RUN_SCENARIO_COLUMNS: &str = "scenario_patch_json, \
@@ -130,6 +144,8 @@ fn run_from_row(row: &SqliteRow) -> DbResult<RunRecord> {
         created_ms: row.try_get("created_ms")?,
         started_ms: row.try_get("started_ms")?,
         finished_ms: row.try_get("finished_ms")?,
+        worker: row.try_get("worker")?,
+        attempt_workers: Vec::new(),
         trace: trace_retention(row.try_get("keep_trace")?, row.try_get("trace_decimate")?),
     })
 }
@@ -253,6 +269,21 @@ pub struct MetricRow {
     pub value: Option<f64>,
 }
 
+/// A run as the metric-column export reads it: its scenario as stored (a patch, or the seed and
+/// when asked the whole scenario of a run stored whole).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MetricColumnRun {
+    pub id: String,
+    pub label: String,
+    pub controller: String,
+    pub status: String,
+    pub tags_json: String,
+    pub scenario_patch_json: Option<String>,
+    /// The `seed` of a run stored whole, as JSON text (a u64 keeps every digit).
+    pub whole_seed: Option<String>,
+    pub whole_scenario: Option<String>,
+}
+
 /// What a trace holds, without its samples.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TraceInfo {
@@ -294,9 +325,9 @@ pub fn controller_key(label: &str) -> String {
         .collect()
 }
 
-impl Store {
+impl SqliteStore {
     /// Opens (creating if needed) and migrates the database at `path`.
-    pub async fn open(path: &Path, read_connections: u32) -> DbResult<Store> {
+    pub async fn open(path: &Path, read_connections: u32) -> DbResult<SqliteStore> {
         let options = SqliteConnectOptions::new()
             .filename(path)
             .create_if_missing(true)
@@ -342,7 +373,7 @@ impl Store {
             .acquire_timeout(Duration::from_secs(30))
             .connect_with(options.clone().pragma("wal_autocheckpoint", "0"))
             .await?;
-        let store = Store {
+        let store = SqliteStore {
             writer,
             reader,
             checkpointer,
@@ -354,11 +385,6 @@ impl Store {
 
     pub(crate) fn writer(&self) -> &SqlitePool {
         &self.writer
-    }
-
-    /// The read pool, for the service's reporting queries (metric columns).
-    pub(crate) fn reader(&self) -> &SqlitePool {
-        &self.reader
     }
 
     pub async fn close(&self) {
@@ -509,13 +535,18 @@ impl Store {
             .bind(id)
             .fetch_optional(&self.reader)
             .await?;
-        row.as_ref()
-            .map(|row| {
-                let mut run = run_from_row(row)?;
-                run.scenario_json = whole_scenario(row, std::mem::take(&mut run.scenario_json))?;
-                Ok(run)
-            })
-            .transpose()
+        let Some(row) = row else {
+            return Ok(None);
+        };
+        let mut run = run_from_row(&row)?;
+        run.scenario_json = whole_scenario(&row, std::mem::take(&mut run.scenario_json))?;
+        run.attempt_workers = sqlx::query_scalar(
+            "SELECT worker FROM run_attempts WHERE run_id = ? ORDER BY attempt, claimed_ms",
+        )
+        .bind(id)
+        .fetch_all(&self.reader)
+        .await?;
+        Ok(Some(run))
     }
 
     /// Runs newest first, strictly older than `before_seq` when given, at most `limit`.
@@ -686,6 +717,48 @@ impl Store {
             .collect()
     }
 
+    /// The base scenario of a batch's runs (JSON), if the experiment has one.
+    pub async fn experiment_base_scenario(&self, id: &str) -> DbResult<Option<String>> {
+        Ok(
+            sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&self.reader)
+                .await?
+                .flatten(),
+        )
+    }
+
+    /// The runs of an experiment in position order, for metric columns; `with_whole` also reads
+    /// the whole scenario of runs stored whole.
+    pub async fn metric_column_runs(
+        &self,
+        experiment_id: &str,
+        with_whole: bool,
+    ) -> DbResult<Vec<MetricColumnRun>> {
+        let rows = sqlx::query(
+            "SELECT id, label, controller, status, tags_json, scenario_patch_json, \
+               CASE WHEN scenario_patch_json IS NULL AND instr(scenario_json, '\"seed\"') > 0 \
+                 THEN scenario_json -> '$.seed' END AS whole_seed, \
+               CASE WHEN scenario_patch_json IS NULL AND ? THEN scenario_json END AS whole_scenario \
+             FROM runs WHERE experiment_id = ? ORDER BY position, seq",
+        )
+        .bind(with_whole)
+        .bind(experiment_id)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter().map(metric_column_run).collect()
+    }
+
+    /// The named metrics (both unit systems) of every run of an experiment: `(run id, metric)`.
+    pub async fn experiment_metric_values(
+        &self,
+        experiment_id: &str,
+        names: &[String],
+    ) -> DbResult<Vec<(String, MetricRow)>> {
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        self.experiment_metrics(experiment_id, &names).await
+    }
+
     /// The named metrics of every run of an experiment, by run id, in one query: SI values, and
     /// the paper-unit ones too with `with_paper` (each a primary-key lookup).
     pub async fn metrics_of_experiment(
@@ -823,6 +896,23 @@ impl Store {
             .await?;
         Ok((row.try_get("raw")?, row.try_get("stored")?))
     }
+}
+
+pub(crate) fn metric_column_run<R: Row>(row: &R) -> DbResult<MetricColumnRun>
+where
+    for<'r> String: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+    for<'a> &'a str: sqlx::ColumnIndex<R>,
+{
+    Ok(MetricColumnRun {
+        id: row.try_get("id")?,
+        label: row.try_get("label")?,
+        controller: row.try_get("controller")?,
+        status: row.try_get("status")?,
+        tags_json: row.try_get("tags_json")?,
+        scenario_patch_json: row.try_get("scenario_patch_json")?,
+        whole_seed: row.try_get("whole_seed")?,
+        whole_scenario: row.try_get("whole_scenario")?,
+    })
 }
 
 /// The query of a run listing, after `prefix` (empty, or `EXPLAIN QUERY PLAN `).

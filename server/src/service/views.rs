@@ -42,6 +42,10 @@ pub struct RunView {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+    /// The worker that claimed the run last (its `--name`, by default hostname:pid).
+    pub worker: Option<String>,
+    /// The worker of each attempt, oldest first.
+    pub attempt_workers: Vec<String>,
     /// How much of the trace is stored: `"full"`, `{"decimate": k}` or `"none"`.
     #[schema(value_type = crate::domain::TraceRetention)]
     pub trace: crate::domain::TraceRetention,
@@ -78,6 +82,8 @@ pub struct RunSummary {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+    /// The worker that claimed the run last.
+    pub worker: Option<String>,
 }
 
 impl From<RunView> for RunSummary {
@@ -102,6 +108,7 @@ impl From<RunView> for RunSummary {
             created_at: run.created_at,
             started_at: run.started_at,
             finished_at: run.finished_at,
+            worker: run.worker,
         }
     }
 }
