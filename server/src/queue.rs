@@ -19,6 +19,17 @@ use crate::store::{
 };
 use crate::trace_codec::{self, EncodedTrace};
 
+/// The SQLite store behind `$store`, or else the same call on the PostgreSQL one
+/// (`store/postgres_queue.rs`).
+macro_rules! sqlite_or {
+    ($store:ident, $pg:ident => $call:expr) => {
+        let $store = match $store {
+            Store::Sqlite(store) => store,
+            Store::Postgres($pg) => return $call.await,
+        };
+    };
+}
+
 /// A run held by a worker.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Claim {
@@ -84,23 +95,47 @@ fn lease_end(lease: Duration) -> i64 {
     now_ms() + lease.as_millis() as i64
 }
 
-/// Claims the oldest queued run, if any.
+/// Claims the oldest queued run, if any, as [`default_worker_name`].
 pub async fn claim(store: &Store, lease: Duration) -> DbResult<Option<Claim>> {
     claim_beyond(store, lease, 0).await
 }
 
+/// `hostname:pid`: what a worker is called unless `--name` says otherwise.
+pub fn default_worker_name() -> String {
+    let mut buffer = [0u8; 256];
+    // SAFETY: the buffer is writable for its whole length; the name is NUL-terminated within it.
+    let named = unsafe { libc::gethostname(buffer.as_mut_ptr().cast(), buffer.len()) } == 0;
+    let end = buffer.iter().position(|&b| b == 0).unwrap_or(0);
+    let host = match named {
+        true if end > 0 => String::from_utf8_lossy(&buffer[..end]).into_owned(),
+        _ => "localhost".to_string(),
+    };
+    format!("{host}:{}", std::process::id())
+}
+
 /// Claims the oldest queued run when more than `keep_queued` runs are queued (so a busy worker
-/// taking its next run ahead leaves the last ones to idle workers).
+/// taking its next run ahead leaves the last ones to idle workers), as [`default_worker_name`].
 pub async fn claim_beyond(
     store: &Store,
     lease: Duration,
     keep_queued: usize,
 ) -> DbResult<Option<Claim>> {
+    claim_beyond_as(store, lease, keep_queued, &default_worker_name()).await
+}
+
+/// [`claim_beyond`], recording `worker` as the one that runs this attempt.
+pub async fn claim_beyond_as(
+    store: &Store,
+    lease: Duration,
+    keep_queued: usize,
+    worker: &str,
+) -> DbResult<Option<Claim>> {
+    sqlite_or!(store, pg => pg.claim(lease, keep_queued, worker));
     let token = new_id("claim");
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let row = sqlx::query(
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
-         started_ms = ?, progress = 0 \
+         started_ms = ?, progress = 0, worker = ? \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
          AND (SELECT COUNT(*) FROM (SELECT 1 FROM runs WHERE status = 'queued' LIMIT ?)) > ? \
          RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace, trace_decimate",
@@ -108,6 +143,7 @@ pub async fn claim_beyond(
     .bind(&token)
     .bind(lease_end(lease))
     .bind(now_ms())
+    .bind(worker)
     .bind(keep_queued as i64 + 1)
     .bind(keep_queued as i64)
     .fetch_optional(&mut *tx)
@@ -116,6 +152,15 @@ pub async fn claim_beyond(
         tx.commit().await?;
         return Ok(None);
     };
+    sqlx::query(
+        "INSERT INTO run_attempts (run_id, attempt, worker, claimed_ms) VALUES (?, ?, ?, ?)",
+    )
+    .bind(row.try_get::<String, _>("id")?)
+    .bind(row.try_get::<i64, _>("attempts")?)
+    .bind(worker)
+    .bind(now_ms())
+    .execute(&mut *tx)
+    .await?;
     let patch: Option<String> = row.try_get("scenario_patch_json")?;
     let base: Option<String> = match &patch {
         Some(_) => sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = ?")
@@ -155,15 +200,17 @@ pub async fn insert_running(
     run: &NewRun,
     client: Option<&str>,
     lease: Duration,
+    worker: &str,
 ) -> DbResult<Claim> {
+    sqlite_or!(store, pg => pg.insert_running(run, client, lease, worker));
     let token = new_id("claim");
     let now = now_ms();
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let seq: i64 = sqlx::query_scalar(
         "INSERT INTO runs (id, label, name, tags_json, controller, controller_key, scenario_json, \
          scenario_hash, code_version, duration_s, created_ms, client, keep_trace, trace_decimate, status, \
-         claim_token, lease_expires_ms, attempts, started_ms, progress) \
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, 1, ?, 0) RETURNING seq",
+         claim_token, lease_expires_ms, attempts, started_ms, progress, worker) \
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, 1, ?, 0, ?) RETURNING seq",
     )
     .bind(&run.id)
     .bind(&run.label)
@@ -182,6 +229,7 @@ pub async fn insert_running(
     .bind(&token)
     .bind(lease_end(lease))
     .bind(now)
+    .bind(worker)
     .fetch_one(&mut *tx)
     .await?;
     for tag in &run.tags {
@@ -191,15 +239,28 @@ pub async fn insert_running(
             .execute(&mut *tx)
             .await?;
     }
+    sqlx::query(
+        "INSERT INTO run_attempts (run_id, attempt, worker, claimed_ms) VALUES (?, 1, ?, ?)",
+    )
+    .bind(&run.id)
+    .bind(worker)
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
     tx.commit().await?;
-    Ok(Claim {
+    Ok(running_claim(run, token))
+}
+
+/// The claim of a run inserted already running (attempt 1).
+pub(crate) fn running_claim(run: &NewRun, token: String) -> Claim {
+    Claim {
         run_id: run.id.clone(),
         token,
         attempt: 1,
         scenario_json: run.scenario_json.clone(),
         duration_s: run.duration_s,
         trace: run.trace,
-    })
+    }
 }
 
 /// Extends the lease of a claim and records its progress; tells whether cancellation was asked.
@@ -209,6 +270,7 @@ pub async fn renew(
     lease: Duration,
     progress: f64,
 ) -> DbResult<Renewal> {
+    sqlite_or!(store, pg => pg.renew(claim, lease, progress));
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let cancel: Option<i64> = sqlx::query_scalar(
         "UPDATE runs SET lease_expires_ms = ?, progress = ? WHERE id = ? AND claim_token = ? AND status = 'running' \
@@ -239,6 +301,7 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
 /// `BEGIN IMMEDIATE` and one WAL commit for all). Per run, true when stored; false (nothing
 /// written for it) when its claim is no longer current. An error stores none of them.
 pub async fn finish_many(store: &Store, results: &[(&Claim, &FinishedRun)]) -> DbResult<Vec<bool>> {
+    sqlite_or!(store, pg => pg.finish_many(results));
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let mut stored = Vec::with_capacity(results.len());
     for (claim, finished) in results {
@@ -315,6 +378,7 @@ async fn write_finished(
 /// Hands a claimed run back to the queue (graceful shutdown): the attempt is not counted, and a
 /// run whose cancellation was asked ends cancelled instead.
 pub async fn release(store: &Store, claim: &Claim) -> DbResult<bool> {
+    sqlite_or!(store, pg => pg.release(claim));
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let updated = sqlx::query(
         "UPDATE runs SET status = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'queued' END, \
@@ -348,6 +412,7 @@ pub async fn refund_attempts(
     tokens: &[String],
     cause: &str,
 ) -> DbResult<Vec<String>> {
+    sqlite_or!(store, pg => pg.refund_attempts(tokens, cause));
     let now = now_ms();
     let error = format!("its worker could not write to the database ({cause}); queued again");
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
@@ -386,6 +451,7 @@ pub async fn reap_expired_noting(
     max_attempts: u32,
     note: Option<&str>,
 ) -> DbResult<Reaped> {
+    sqlite_or!(store, pg => pg.reap_expired_noting(max_attempts, note));
     let now = now_ms();
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let rows = sqlx::query(
@@ -419,6 +485,7 @@ pub async fn reap_expired_noting(
 
 /// Runs waiting in the queue.
 pub async fn depth(store: &Store) -> DbResult<i64> {
+    sqlite_or!(store, pg => pg.depth());
     sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE status = 'queued'")
         .fetch_one(store.writer())
         .await

@@ -41,6 +41,8 @@ pub struct WorkerContext {
     /// Notified when a submission may have made work available.
     pub work: Arc<Notify>,
     pub lease: Duration,
+    /// Recorded with each attempt this worker takes (`--name`, by default hostname:pid).
+    pub name: Arc<str>,
     /// Wall-time limit of one run.
     pub run_timeout: Duration,
     /// Where finished runs are stored (grouped into shared transactions).
@@ -130,7 +132,8 @@ struct Prefetched {
 /// Claims a run (when more than `keep_queued` are queued), counting the time as the claim phase.
 async fn timed_claim(context: &WorkerContext, keep_queued: usize) -> DbResult<Option<Claim>> {
     let claiming = Instant::now();
-    let claimed = queue::claim_beyond(&context.store, context.lease, keep_queued).await;
+    let claimed =
+        queue::claim_beyond_as(&context.store, context.lease, keep_queued, &context.name).await;
     if let Ok(Some(_)) = &claimed {
         context.telemetry.phase(RunPhase::Claim, claiming.elapsed());
     }

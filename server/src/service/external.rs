@@ -143,9 +143,14 @@ impl Service {
             "scenario",
         )?;
         let run = self.new_run(&resolved, None, name, tags);
-        let claim =
-            queue::insert_running(&self.inner.store, &run, client.as_deref(), config.lease())
-                .await?;
+        let claim = queue::insert_running(
+            &self.inner.store,
+            &run,
+            client.as_deref(),
+            config.lease(),
+            &config.worker_name(),
+        )
+        .await?;
         self.inner.telemetry.runs_submitted(1);
         let control = self.inner.running.insert(&claim.run_id);
         let scenario = Arc::new(resolved.scenario);
@@ -201,6 +206,7 @@ impl Service {
             run_timeout: inner.config.run_timeout(),
             results,
             workers: inner.config.worker_count(),
+            name: inner.config.worker_name().into(),
         }
     }
 }

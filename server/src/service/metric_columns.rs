@@ -4,8 +4,6 @@
 
 use std::collections::BTreeSet;
 
-use sqlx::Row;
-
 use rovlab_sim::experiment::metrics::MetricsAccumulator;
 use rovlab_sim::experiment::table::Units;
 
@@ -231,42 +229,34 @@ impl Service {
             .await?
             .map(|spec| spec.vary.into_iter().map(|v| v.path).collect())
             .unwrap_or_default();
-        let base: Option<String> =
-            sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = ?")
-                .bind(&request.experiment_id)
-                .fetch_optional(self.inner.store.reader())
-                .await?
-                .flatten();
+        let base = self
+            .inner
+            .store
+            .experiment_base_scenario(&request.experiment_id)
+            .await?;
         let base: Option<serde_json::Value> = base.and_then(|b| serde_json::from_str(&b).ok());
         // A run of a batch is stored as replacements of the batch's base scenario (small: parsed
         // here); a run stored whole is read whole only when drawn parameters are asked of it,
-        // else SQLite picks out its seed (as JSON text, so a u64 seed keeps every digit), parsing
-        // the scenario only when it names a seed at all.
-        let runs = sqlx::query(
-            "SELECT id, label, controller, status, tags_json, scenario_patch_json, \
-               CASE WHEN scenario_patch_json IS NULL AND instr(scenario_json, '\"seed\"') > 0 \
-                 THEN scenario_json -> '$.seed' END AS whole_seed, \
-               CASE WHEN scenario_patch_json IS NULL AND ? THEN scenario_json END AS whole_scenario \
-             FROM runs WHERE experiment_id = ? ORDER BY position, seq",
-        )
-        .bind(!drawn_paths.is_empty())
-        .bind(&request.experiment_id)
-        .fetch_all(self.inner.store.reader())
-        .await?;
+        // else the store picks out its seed (as JSON text, so a u64 seed keeps every digit).
+        let runs = self
+            .inner
+            .store
+            .metric_column_runs(&request.experiment_id, !drawn_paths.is_empty())
+            .await?;
         let mut rows = Vec::with_capacity(runs.len());
-        for run in &runs {
-            let status: String = run.try_get("status")?;
-            let tags: String = run.try_get("tags_json")?;
+        for run in runs {
+            let status = run.status;
+            let tags = run.tags_json;
             let scenario = RunScenario {
-                patch: run.try_get("scenario_patch_json")?,
-                whole_seed: run.try_get("whole_seed")?,
-                whole: run.try_get("whole_scenario")?,
+                patch: run.scenario_patch_json,
+                whole_seed: run.whole_seed,
+                whole: run.whole_scenario,
                 base: base.as_ref(),
             };
             rows.push(MetricRunRow {
-                id: run.try_get("id")?,
-                label: run.try_get("label")?,
-                controller: run.try_get("controller")?,
+                id: run.id,
+                label: run.label,
+                controller: run.controller,
                 status: status.parse().map_err(|_| {
                     ServiceError::Internal(format!("a run has the status {status:?}"))
                 })?,
@@ -300,25 +290,11 @@ impl Service {
             .enumerate()
             .map(|(i, row)| (row.id.clone(), i))
             .collect();
-        let names_json = serde_json::to_string(names).unwrap_or_else(|_| "[]".into());
-        // Naming the units too makes every value a point lookup of the metrics' primary key
-        // (run_id, units, name) rather than a walk over all of a run's metrics.
-        let units_json = if units == Units::Paper {
-            r#"["si","paper"]"#
-        } else {
-            r#"["si"]"#
-        };
-        let values = sqlx::query(
-            "SELECT m.run_id, m.name, m.units, m.value FROM runs r \
-             JOIN metrics m ON m.run_id = r.id \
-             WHERE r.experiment_id = ? AND m.units IN (SELECT value FROM json_each(?)) \
-               AND m.name IN (SELECT value FROM json_each(?))",
-        )
-        .bind(experiment_id)
-        .bind(units_json)
-        .bind(names_json)
-        .fetch_all(self.inner.store.reader())
-        .await?;
+        let values = self
+            .inner
+            .store
+            .experiment_metric_values(experiment_id, names)
+            .await?;
         let column: std::collections::HashMap<&str, usize> = names
             .iter()
             .enumerate()
@@ -332,16 +308,14 @@ impl Service {
             &["si"]
         };
         for &pass in passes {
-            for value in &values {
-                let unit: String = value.try_get("units")?;
-                if unit != pass {
+            for (run_id, metric) in &values {
+                if (if metric.paper { "paper" } else { "si" }) != pass {
                     continue;
                 }
-                let run_id: String = value.try_get("run_id")?;
-                let name: String = value.try_get("name")?;
-                if let (Some(&row), Some(&col)) = (index.get(&run_id), column.get(name.as_str())) {
-                    let v: Option<f64> = value.try_get("value")?;
-                    rows[row].values[col] = v.filter(|v| v.is_finite());
+                if let (Some(&row), Some(&col)) =
+                    (index.get(run_id), column.get(metric.name.as_str()))
+                {
+                    rows[row].values[col] = metric.value.filter(|v| v.is_finite());
                 }
             }
         }

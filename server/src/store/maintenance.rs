@@ -20,7 +20,7 @@ use std::time::Duration;
 
 use sqlx::Row;
 
-use super::{DbResult, Store};
+use super::{DbResult, SqliteStore};
 
 /// A WAL file over this size gets a `RESTART` checkpoint from the writer.
 pub const WAL_RESTART_BYTES: u64 = 16 << 20;
@@ -54,7 +54,7 @@ pub fn wal_path(database: &Path) -> PathBuf {
     PathBuf::from(wal)
 }
 
-impl Store {
+impl SqliteStore {
     /// Checkpoints the WAL and returns freed pages; see the module docs.
     pub async fn maintain(&self) -> DbResult<Maintenance> {
         self.checkpoint().await?;

@@ -108,6 +108,11 @@ async fn cycle(app: &TestApp) -> u64 {
 
 #[tokio::test]
 async fn repeated_submit_and_delete_cycles_do_not_grow_the_database_file() {
+    if crate::helpers::sqlite_only(
+        "repeated_submit_and_delete_cycles_do_not_grow_the_database_file",
+    ) {
+        return;
+    }
     let app = spawn_app().await;
     let empty = settled_size(&app).await;
     let mut with_runs = Vec::new();
