@@ -17,9 +17,32 @@ pub fn wrap_angle(angle: f64) -> f64 {
     a
 }
 
+/// [`wrap_angle`] that returns an angle already in (−π, π] unchanged, bit for bit (`wrap_angle`
+/// rounds a negative one through +2π), and skips the remainder for it: the estimator's innovations
+/// and the sensors' angles, which are almost always in range.
+pub fn wrap_angle_in_range(angle: f64) -> f64 {
+    use std::f64::consts::PI;
+    if -PI < angle && angle <= PI {
+        angle
+    } else {
+        wrap_angle(angle)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wrapping_in_range_keeps_in_range_angles_and_otherwise_wraps() {
+        use std::f64::consts::PI;
+        for a in [0.0, -1e-20, 1.0, -3.0, PI] {
+            assert_eq!(wrap_angle_in_range(a).to_bits(), a.to_bits());
+        }
+        for a in [-PI, 4.0, -7.5, 100.0] {
+            assert_eq!(wrap_angle_in_range(a).to_bits(), wrap_angle(a).to_bits());
+        }
+    }
 
     #[test]
     fn skew_matrix_is_the_cross_product() {

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{SpecError, check};
 use crate::estimation::sensors::Measurement;
-use crate::math::wrap_angle;
+use crate::math::wrap_angle_in_range;
 use crate::plant::body::RigidBody;
 use crate::plant::dynamics::{self, Attitude, State};
 use crate::plant::thrusters::{ThrustVector, Thrusters};
@@ -69,12 +69,29 @@ pub struct EkfSettings {
     /// Initial standard deviation per state (the initial estimate is the true initial state).
     pub initial_std: [f64; 12],
     /// How often the transition matrix Φ is re-linearised (s); between, the last Φ propagates the
-    /// covariance (the mean is always integrated by RK4 on the full model).
+    /// covariance (the mean is always integrated on the full model, by `mean_integrator`).
     pub linearisation_period_s: f64,
     /// Longest interval (s) the covariance is propagated over at once; it is brought forward only
     /// when a sample or the caller needs it, and at least this often.
     #[serde(default = "default_covariance_period_s")]
     pub covariance_period_s: f64,
+    /// How the mean is integrated over a plant step on the full model.
+    #[serde(default)]
+    pub mean_integrator: MeanIntegrator,
+}
+
+/// The integrator of the filter's mean prediction (over one plant step, thrust held).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum MeanIntegrator {
+    /// Heun's second-order method, two model evaluations: its local error (~10⁻⁷ of a state per
+    /// 0.01 s step on the Kaxan) is far below the process noise the filter adds per step (~5·10⁻³
+    /// m/s on the velocities).
+    #[default]
+    Heun,
+    /// Classical RK4, four model evaluations: the plant's own integrator, so a filter with an exact
+    /// model predicts the plant exactly.
+    Rk4,
 }
 
 fn default_covariance_period_s() -> f64 {
@@ -98,6 +115,7 @@ impl Default for EkfSettings {
             ],
             linearisation_period_s: 0.1,
             covariance_period_s: default_covariance_period_s(),
+            mean_integrator: MeanIntegrator::default(),
         }
     }
 }
@@ -137,34 +155,67 @@ pub struct EkfModel {
 
 /// One linearisation of the model about the estimate: A = F·Δt (F = ∂f/∂x), A²/2, the one-step
 /// transition Φ = I + A + A²/2, and the columns of A that are not identically zero (f does not
-/// read the position, so the first three are; A² has zero columns where A has).
+/// read the position, so the first three are; A² has zero columns where A has). Over m steps the
+/// transition is Φ(mΔt) = I + mA + (mA)²/2.
 #[derive(Debug, Clone)]
 struct Linearisation {
     a: Covariance,
     a2_half: Covariance,
     phi: Covariance,
     active: Vec<usize>,
+    /// G = Φ(mΔt) − I for m = `period_steps`, the usual propagation length.
+    period_steps: usize,
+    g_period: Covariance,
 }
 
 impl Linearisation {
-    fn new(jacobian: &Covariance, step_s: f64) -> Self {
-        let a = jacobian * step_s;
-        let a2_half = a * a * 0.5;
-        let active = (0..12)
-            .filter(|&j| a.column(j).iter().any(|v| *v != 0.0))
+    fn new(jacobian: &Covariance, step_s: f64, period_steps: usize) -> Self {
+        let mut a = *jacobian;
+        a.data.0.iter_mut().flatten().for_each(|v| *v *= step_s);
+        let active: Vec<usize> = (0..12)
+            .filter(|&j| a.data.0[j].iter().any(|v| *v != 0.0))
             .collect();
-        Self {
+        // A²/2 over the active columns only: (A·A)_{·j} = Σ_k A_{·k}·A_kj, zero where A_{·j} is.
+        let am = &a.data.0;
+        let mut a2_half = Covariance::zeros();
+        for &j in &active {
+            let column = &mut a2_half.data.0[j];
+            for &k in &active {
+                let akj = am[j][k] * 0.5;
+                for (v, aik) in column.iter_mut().zip(am[k].iter()) {
+                    *v += aik * akj;
+                }
+            }
+        }
+        let mut phi = Covariance::identity();
+        for (j, column) in phi.data.0.iter_mut().enumerate() {
+            for (i, v) in column.iter_mut().enumerate() {
+                *v = (*v + am[j][i]) + a2_half.data.0[j][i];
+            }
+        }
+        let mut lin = Self {
             a,
             a2_half,
-            phi: Covariance::identity() + a + a2_half,
+            phi,
             active,
-        }
+            period_steps,
+            g_period: Covariance::zeros(),
+        };
+        lin.g_period = lin.transition_minus_identity(period_steps);
+        lin
     }
 
-    /// G = Φ(mΔt) − I = mA + (mA)²/2, the second-order transition over `m` steps, minus I.
+    /// G = Φ(mΔt) − I = mA + (mA)²/2 over `m` steps (its inactive columns zero).
     fn transition_minus_identity(&self, m: usize) -> Covariance {
-        let m = m as f64;
-        self.a * m + self.a2_half * (m * m)
+        let (m1, m2) = (m as f64, (m * m) as f64);
+        let (am, a2m) = (&self.a.data.0, &self.a2_half.data.0);
+        let mut g = Covariance::zeros();
+        for &k in &self.active {
+            for i in 0..12 {
+                g.data.0[k][i] = am[k][i] * m1 + a2m[k][i] * m2;
+            }
+        }
+        g
     }
 }
 
@@ -194,6 +245,7 @@ pub struct Ekf {
     thrusters: Thrusters,
     current: Vector3<f64>,
     thruster_tau: Option<f64>,
+    mean_integrator: MeanIntegrator,
     /// The filter's lagged thrust (when it models a lag).
     lagged_thrust: ThrustVector,
     process: SVector<f64, 12>,
@@ -236,6 +288,7 @@ impl Ekf {
             thrusters: model.thrusters,
             current: model.current,
             thruster_tau: settings.thruster_time_constant_s,
+            mean_integrator: settings.mean_integrator,
             lagged_thrust: ThrustVector::zeros(),
             process: SVector::from(settings.process_noise),
             step_s,
@@ -284,17 +337,23 @@ impl Ekf {
     }
 
     fn open_step(&mut self, step: usize) {
+        // The record leaving the history lends its sample buffer to the new one (no allocation
+        // per step once the history is full).
+        let mut measurements = Vec::new();
+        while self.history.len() >= self.history_len {
+            if let Some(old) = self.history.pop_front() {
+                measurements = old.measurements;
+            }
+        }
+        measurements.clear();
         self.history.push_back(StepRecord {
             step,
             prior_x: self.x,
             posterior_x: self.x,
-            measurements: Vec::new(),
+            measurements,
             linearisation: usize::MAX,
             body: self.bodies.len() - 1,
         });
-        while self.history.len() > self.history_len {
-            self.history.pop_front();
-        }
         let first_step = self.history.front().map_or(0, |r| r.step);
         while self
             .checkpoints
@@ -379,12 +438,7 @@ impl Ekf {
                 m += 1;
             }
             let lin = &self.linearisations[id - self.first_linearisation];
-            propagate_covariance(
-                p,
-                &lin.transition_minus_identity(m),
-                &lin.active,
-                &(self.process * (m as f64 * self.step_s)),
-            );
+            propagate_covariance(p, lin, m, &(self.process * (m as f64 * self.step_s)));
             step += m;
         }
     }
@@ -452,16 +506,20 @@ impl Ekf {
         let force = self.thrusters.generalised_force(&thrust);
         let body_index = self.history.back().map_or(0, |r| r.body);
         let body = &self.bodies[body_index];
+        // f at the estimate: the integrator's first stage and the Jacobian's base point.
+        let attitude = Attitude::new(&dynamics::pose(&self.x));
+        let f0 = self.derivative(&self.x, &force, body, &attitude);
         match self.linearisation_age {
             Some(age) if age < self.linearise_every => self.linearisation_age = Some(age + 1),
             _ => {
-                let lin = Linearisation::new(&self.jacobian(&self.x, &force, body), self.step_s);
+                let jacobian = self.jacobian(&self.x, &f0, &force, body, &attitude);
+                let lin = Linearisation::new(&jacobian, self.step_s, self.covariance_every);
                 self.linearisations.push_back(lin);
                 self.linearisation_age = Some(1);
             }
         }
         let id = self.first_linearisation + self.linearisations.len() - 1;
-        let x = self.propagate_mean(&self.x, &force, body);
+        let x = self.propagate_mean(&self.x, &f0, &force, body);
         let posterior = self.x;
         let step = if let Some(record) = self.history.back_mut() {
             record.posterior_x = posterior;
@@ -477,36 +535,61 @@ impl Ekf {
         }
     }
 
-    fn propagate_mean(&self, x: &State, force: &Vector6<f64>, body: &RigidBody) -> State {
-        dynamics::rk4_step(x, self.step_s, |_, _, s| {
-            dynamics::state_derivative_at(
-                body,
-                &self.current,
-                s,
-                force,
-                &Attitude::new(&dynamics::pose(s)),
-            )
-        })
+    /// f(x) of the filter's model, eq. (5), at x with its attitude.
+    fn derivative(
+        &self,
+        x: &State,
+        force: &Vector6<f64>,
+        body: &RigidBody,
+        attitude: &Attitude,
+    ) -> State {
+        dynamics::state_derivative_at(body, &self.current, x, force, attitude)
     }
 
-    /// F = ∂f/∂x by forward differences at x.
-    fn jacobian(&self, x: &State, force: &Vector6<f64>, body: &RigidBody) -> Covariance {
-        let f = |s: &State| {
-            dynamics::state_derivative_at(
-                body,
-                &self.current,
-                s,
-                force,
-                &Attitude::new(&dynamics::pose(s)),
-            )
-        };
-        let f0 = f(x);
+    /// The mean one plant step on, from x with f0 = f(x).
+    fn propagate_mean(
+        &self,
+        x: &State,
+        f0: &State,
+        force: &Vector6<f64>,
+        body: &RigidBody,
+    ) -> State {
+        let f = |s: &State| self.derivative(s, force, body, &Attitude::new(&dynamics::pose(s)));
+        let dt = self.step_s;
+        match self.mean_integrator {
+            MeanIntegrator::Heun => {
+                let k2 = f(&(x + f0 * dt));
+                x + (f0 + k2) * (0.5 * dt)
+            }
+            MeanIntegrator::Rk4 => {
+                dynamics::rk4_step(x, dt, |stage, _, s| if stage == 0 { *f0 } else { f(s) })
+            }
+        }
+    }
+
+    /// F = ∂f/∂x by forward differences at x (f0 = f(x)). f does not read the position (its
+    /// columns stay zero), and a shifted velocity keeps the attitude (R, T and the restoring
+    /// trigonometry are computed once for the six velocity columns).
+    fn jacobian(
+        &self,
+        x: &State,
+        f0: &State,
+        force: &Vector6<f64>,
+        body: &RigidBody,
+        attitude: &Attitude,
+    ) -> Covariance {
         let mut jac = Covariance::zeros();
-        for j in 0..12 {
+        for j in 3..12 {
             let h = 1e-7 * x[j].abs().max(1.0);
             let mut shifted = *x;
             shifted[j] += h;
-            jac.set_column(j, &((f(&shifted) - f0) / h));
+            let shifted_attitude = if j < 6 {
+                Attitude::new(&dynamics::pose(&shifted))
+            } else {
+                *attitude
+            };
+            let fj = self.derivative(&shifted, force, body, &shifted_attitude);
+            jac.set_column(j, &((fj - f0) / h));
         }
         jac
     }
@@ -517,7 +600,11 @@ fn steps_in(period_s: f64, step_s: f64) -> usize {
     (period_s / step_s).round().max(1.0) as usize
 }
 
-/// Sequential scalar Joseph-form updates with one sample.
+/// Sequential scalar updates with one sample. For a scalar channel s with its optimal gain
+/// K = P_s/S (S = P_ss + r) the Joseph form (I − K·e_sᵀ)·P·(I − K·e_sᵀ)ᵀ + r·K·Kᵀ expands to
+/// P − K·P_sᵀ − P_s·Kᵀ + S·K·Kᵀ = P − P_s·P_sᵀ/S: the same rank-one term, computed as k·kᵀ with
+/// k = P_s/√S, whose entries k_i·k_j are bitwise the same at (i, j) and (j, i), so P stays exactly
+/// symmetric.
 fn update(x: &mut State, p: &mut Covariance, m: &Measurement) {
     for (c, &s) in m.kind.state_indices().iter().enumerate() {
         let r = m.noise_std[c] * m.noise_std[c];
@@ -527,45 +614,48 @@ fn update(x: &mut State, p: &mut Covariance, m: &Measurement) {
         }
         let mut innovation = m.values[c] - x[s];
         if m.kind.is_angle(c) {
-            innovation = wrap_angle(innovation);
+            innovation = wrap_angle_in_range(innovation);
         }
-        let column: [f64; 12] = p.column(s).into_owned().into();
-        let gain = column.map(|v| v / innovation_var);
-        for (xi, gi) in x.iter_mut().zip(gain) {
-            *xi += gi * innovation;
+        let root = innovation_var.sqrt();
+        // P is symmetric: its column s is P_s.
+        let k = p.data.0[s].map(|v| v / root);
+        let step = innovation / root;
+        for (xi, ki) in x.iter_mut().zip(k.iter()) {
+            *xi += ki * step;
         }
-        // Joseph form (I − K·e_sᵀ)·P·(I − K·e_sᵀ)ᵀ + r·K·Kᵀ, expanded for a scalar channel:
-        // P − K·P_sᵀ − P_s·Kᵀ + (P_ss + r)·K·Kᵀ, in O(n²); each term is written so that it is
-        // bitwise the same at (i, j) and (j, i), so P stays exactly symmetric.
-        let pm = &mut p.data.0;
-        for (j, p_column) in pm.iter_mut().enumerate() {
-            for (i, v) in p_column.iter_mut().enumerate() {
-                *v += innovation_var * (gain[i] * gain[j])
-                    - (gain[i] * column[j] + column[i] * gain[j]);
+        for (p_column, kj) in p.data.0.iter_mut().zip(k.iter()) {
+            for (v, ki) in p_column.iter_mut().zip(k.iter()) {
+                *v -= ki * kj;
             }
         }
     }
 }
 
-/// P' = P + G·P + (G·P)ᵀ + Q_d with G = Φ − I: ΦPΦᵀ + Q_d without its O(Δt²) term G·P·Gᵀ, one
-/// matrix product instead of two (the covariance integrated by Euler over `m` plant steps with the
-/// second-order Φ; |λ·mΔt| ≤ 0.2 for the Kaxan at the default period, inside its stability bound).
-/// Only G's `active` (not identically zero) columns enter the product, and P stays exactly
-/// symmetric.
+/// P' = P + G·P + (G·P)ᵀ + Q_d with G = Φ(mΔt) − I = mA + (mA)²/2: ΦPΦᵀ + Q_d without its O(Δt²)
+/// term G·P·Gᵀ, one matrix product instead of two (the covariance integrated by Euler over `m`
+/// plant steps with the second-order Φ; |λ·mΔt| ≤ 0.2 for the Kaxan at the default period, inside
+/// its stability bound). Only G's `active` (not identically zero) columns are formed and enter the
+/// product, and P stays exactly symmetric.
 fn propagate_covariance(
     p: &mut Covariance,
-    g: &Covariance,
-    active: &[usize],
+    lin: &Linearisation,
+    m: usize,
     q_diagonal: &SVector<f64, 12>,
 ) {
-    let gm = &g.data.0;
+    let built;
+    let g = if m == lin.period_steps {
+        &lin.g_period.data.0
+    } else {
+        built = lin.transition_minus_identity(m);
+        &built.data.0
+    };
     let pm = &mut p.data.0;
     let mut gp = [[0.0_f64; 12]; 12];
-    for (j, gp_column) in gp.iter_mut().enumerate() {
-        for &k in active {
-            let pkj = pm[j][k];
-            for (i, v) in gp_column.iter_mut().enumerate() {
-                *v += gm[k][i] * pkj;
+    for (gp_column, p_column) in gp.iter_mut().zip(pm.iter()) {
+        for &k in &lin.active {
+            let pkj = p_column[k];
+            for (v, gki) in gp_column.iter_mut().zip(g[k].iter()) {
+                *v += gki * pkj;
             }
         }
     }
@@ -582,17 +672,38 @@ fn propagate_covariance(
 pub fn estimation_error(truth: &State, estimate: &State) -> State {
     let mut e = truth - estimate;
     for i in 3..6 {
-        e[i] = wrap_angle(e[i]);
+        e[i] = wrap_angle_in_range(e[i]);
     }
     e
 }
 
-/// Normalised estimation error squared eᵀP⁻¹e (NaN when P is not positive definite).
+/// Normalised estimation error squared eᵀP⁻¹e = |L⁻¹e|² with P = LLᵀ (Cholesky, row by row with
+/// the forward substitution alongside); NaN when P is not positive definite.
 pub fn nees(error: &State, p: &Covariance) -> f64 {
-    match p.cholesky() {
-        Some(c) => error.dot(&c.solve(error)),
-        None => f64::NAN,
+    let pm = &p.data.0;
+    let mut l = [[0.0_f64; 12]; 12];
+    let mut y = [0.0_f64; 12];
+    for i in 0..12 {
+        for j in 0..=i {
+            let mut s = pm[j][i];
+            for k in 0..j {
+                s -= l[i][k] * l[j][k];
+            }
+            if j < i {
+                l[i][j] = s / l[j][j];
+            } else if s > 0.0 {
+                l[i][i] = s.sqrt();
+            } else {
+                return f64::NAN;
+            }
+        }
+        let mut s = error[i];
+        for k in 0..i {
+            s -= l[i][k] * y[k];
+        }
+        y[i] = s / l[i][i];
     }
+    y.iter().map(|v| v * v).sum()
 }
 
 #[cfg(test)]
@@ -646,6 +757,8 @@ mod tests {
         let mut settings = EkfSettings::default();
         if zero_noise {
             settings.process_noise = [1e-12; 12];
+            // The plant's integrator: with an exact model the filter then predicts it exactly.
+            settings.mean_integrator = MeanIntegrator::Rk4;
         }
         let mut sensors = Sensor::build_all(specs, seed, dt);
         let delay = sensors.iter().map(|s| s.delay_steps()).max().unwrap_or(0);
@@ -687,6 +800,35 @@ mod tests {
     fn with_zero_noise_and_an_exact_model_it_tracks_the_truth() {
         let (_, worst) = run(1, 3000, true, &suite(true));
         assert!(worst < 1e-9, "{worst}");
+    }
+
+    /// The default Heun mean against RK4 (the plant's integrator) over 30 s of the thrust profile,
+    /// without any sample: their gap is the integration error the filter adds, and it stays far
+    /// below the process noise's per-step standard deviation (√(2.5·10⁻³·0.01) = 5·10⁻³ on ν).
+    #[test]
+    fn the_heun_mean_stays_within_its_integration_error_of_rk4() {
+        let settings = EkfSettings::default();
+        assert_eq!(settings.mean_integrator, MeanIntegrator::Heun);
+        let rk4 = EkfSettings {
+            mean_integrator: MeanIntegrator::Rk4,
+            ..settings.clone()
+        };
+        let mut heun = Ekf::new(&settings, model(), State::zeros(), 0.01, 0);
+        let mut exact = Ekf::new(&rk4, model(), State::zeros(), 0.01, 0);
+        let (mut worst_step, mut moved) = (0.0_f64, 0.0_f64);
+        for k in 0..3000 {
+            // One step from the same estimate: the local error.
+            let mut from_exact = heun.clone();
+            from_exact.x = exact.x;
+            from_exact.predict(&thrust(k));
+            heun.predict(&thrust(k));
+            exact.predict(&thrust(k));
+            worst_step = worst_step.max((from_exact.x - exact.x).amax());
+            moved = moved.max(exact.x.fixed_rows::<6>(6).amax());
+        }
+        assert!(moved > 0.1, "the profile moves the vehicle: {moved}");
+        assert!(worst_step < 1e-5, "local error {worst_step:e}");
+        assert!(worst_step > 0.0, "Heun is not RK4");
     }
 
     /// χ² quantile by Wilson–Hilferty (accurate to < 0.1 % at hundreds of degrees of freedom).

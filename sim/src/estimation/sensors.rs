@@ -8,7 +8,7 @@ use std::collections::VecDeque;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{SpecError, check};
-use crate::math::wrap_angle;
+use crate::math::wrap_angle_in_range;
 use crate::plant::dynamics::State;
 use crate::random::{RandomStream, sensor_stream};
 
@@ -285,7 +285,7 @@ impl Sensor {
             let noise = self.spec.noise_std[i] * self.stream.normal();
             values[i] = truth[s] + self.spec.bias[i] + self.walk[i] + noise;
             if kind.is_angle(i) {
-                values[i] = wrap_angle(values[i]);
+                values[i] = wrap_angle_in_range(values[i]);
             }
             noise_std[i] = self.spec.noise_std[i];
         }
@@ -332,6 +332,7 @@ impl Sensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::math::wrap_angle;
 
     const Z: f64 = 3.29; // two-sided 99.9 % normal quantile
 
