@@ -113,7 +113,7 @@ impl Default for EkfSettings {
             initial_std: [
                 0.1, 0.1, 0.1, 0.02, 0.02, 0.05, 0.05, 0.05, 0.05, 0.02, 0.02, 0.02,
             ],
-            linearisation_period_s: 0.1,
+            linearisation_period_s: 0.2,
             covariance_period_s: default_covariance_period_s(),
             mean_integrator: MeanIntegrator::default(),
         }
@@ -179,13 +179,14 @@ impl Linearisation {
         let am = &a.data.0;
         let mut a2_half = Covariance::zeros();
         for &j in &active {
-            let column = &mut a2_half.data.0[j];
+            let mut column = [0.0_f64; 12];
             for &k in &active {
                 let akj = am[j][k] * 0.5;
                 for (v, aik) in column.iter_mut().zip(am[k].iter()) {
                     *v += aik * akj;
                 }
             }
+            a2_half.data.0[j] = column;
         }
         let mut phi = Covariance::identity();
         for (j, column) in phi.data.0.iter_mut().enumerate() {
@@ -400,10 +401,12 @@ impl Ekf {
         let fused_now = self.history.back().map_or(0, |r| r.measurements.len());
         if fused_now > fused_before {
             self.bring_covariance_forward();
-            for i in fused_before..fused_now {
-                let m = self.history.back().expect("a record per step").measurements[i];
-                update(&mut self.x, &mut self.p, &m);
-            }
+            let record = self.history.back().expect("a record per step");
+            update(
+                &mut self.x,
+                &mut self.p,
+                &record.measurements[fused_before..fused_now],
+            );
         }
     }
 
@@ -468,10 +471,7 @@ impl Ekf {
                 self.checkpoints.push_back(Checkpoint { step, prior_p: p });
             }
             self.history[i].prior_x = x;
-            for j in 0..self.history[i].measurements.len() {
-                let m = self.history[i].measurements[j];
-                update(&mut x, &mut p, &m);
-            }
+            update(&mut x, &mut p, &self.history[i].measurements);
             if i < last {
                 // The correction of this step's posterior carries to the next prior through Φ
                 // (first order, as the covariance does).
@@ -600,34 +600,69 @@ fn steps_in(period_s: f64, step_s: f64) -> usize {
     (period_s / step_s).round().max(1.0) as usize
 }
 
-/// Sequential scalar updates with one sample. For a scalar channel s with its optimal gain
-/// K = P_s/S (S = P_ss + r) the Joseph form (I − K·e_sᵀ)·P·(I − K·e_sᵀ)ᵀ + r·K·Kᵀ expands to
-/// P − K·P_sᵀ − P_s·Kᵀ + S·K·Kᵀ = P − P_s·P_sᵀ/S: the same rank-one term, computed as k·kᵀ with
-/// k = P_s/√S, whose entries k_i·k_j are bitwise the same at (i, j) and (j, i), so P stays exactly
-/// symmetric.
-fn update(x: &mut State, p: &mut Covariance, m: &Measurement) {
-    for (c, &s) in m.kind.state_indices().iter().enumerate() {
-        let r = m.noise_std[c] * m.noise_std[c];
-        let innovation_var = p[(s, s)] + r;
-        if !(innovation_var > 1e-300) {
-            continue;
+/// Most scalar channels fused in one pass over P.
+const BATCH_CHANNELS: usize = 12;
+
+/// Sequential scalar updates with the samples, channel by channel. For a scalar channel s with its
+/// optimal gain K = P_s/S (S = P_ss + r) the Joseph form (I − K·e_sᵀ)·P·(I − K·e_sᵀ)ᵀ + r·K·Kᵀ
+/// expands to P − K·P_sᵀ − P_s·Kᵀ + S·K·Kᵀ = P − P_s·P_sᵀ/S: the same rank-one term, subtracted as
+/// k·kᵀ with k = P_s/√S. The channels of a batch are applied in one pass over P: channel c's P_s is
+/// P's column less the earlier channels' terms (the same subtractions in the same order, so the
+/// result is bit for bit the channel-by-channel one). Each entry k_i·k_j is bitwise the same at
+/// (i, j) and (j, i), so P stays exactly symmetric.
+fn update(x: &mut State, p: &mut Covariance, measurements: &[Measurement]) {
+    let mut ks = [[0.0_f64; 12]; BATCH_CHANNELS];
+    let mut n = 0;
+    for m in measurements {
+        for (c, &s) in m.kind.state_indices().iter().enumerate() {
+            if n == BATCH_CHANNELS {
+                subtract_outer_products(p, &ks[..n]);
+                n = 0;
+            }
+            // P is symmetric: its column s is P_s.
+            let mut column = p.data.0[s];
+            for k in &ks[..n] {
+                let ks_s = k[s];
+                for (v, ki) in column.iter_mut().zip(k.iter()) {
+                    *v -= ki * ks_s;
+                }
+            }
+            let r = m.noise_std[c] * m.noise_std[c];
+            let innovation_var = column[s] + r;
+            if !(innovation_var > 1e-300) {
+                continue;
+            }
+            let mut innovation = m.values[c] - x[s];
+            if m.kind.is_angle(c) {
+                innovation = wrap_angle_in_range(innovation);
+            }
+            let root = innovation_var.sqrt();
+            let k = column.map(|v| v / root);
+            let step = innovation / root;
+            for (xi, ki) in x.iter_mut().zip(k.iter()) {
+                *xi += ki * step;
+            }
+            ks[n] = k;
+            n += 1;
         }
-        let mut innovation = m.values[c] - x[s];
-        if m.kind.is_angle(c) {
-            innovation = wrap_angle_in_range(innovation);
-        }
-        let root = innovation_var.sqrt();
-        // P is symmetric: its column s is P_s.
-        let k = p.data.0[s].map(|v| v / root);
-        let step = innovation / root;
-        for (xi, ki) in x.iter_mut().zip(k.iter()) {
-            *xi += ki * step;
-        }
-        for (p_column, kj) in p.data.0.iter_mut().zip(k.iter()) {
-            for (v, ki) in p_column.iter_mut().zip(k.iter()) {
+    }
+    subtract_outer_products(p, &ks[..n]);
+}
+
+/// P −= Σ k·kᵀ over the batch, in its order, one pass over P.
+fn subtract_outer_products(p: &mut Covariance, ks: &[[f64; 12]]) {
+    if ks.is_empty() {
+        return;
+    }
+    for (j, p_column) in p.data.0.iter_mut().enumerate() {
+        let mut column = *p_column;
+        for k in ks {
+            let kj = k[j];
+            for (v, ki) in column.iter_mut().zip(k.iter()) {
                 *v -= ki * kj;
             }
         }
+        *p_column = column;
     }
 }
 
@@ -652,12 +687,15 @@ fn propagate_covariance(
     let pm = &mut p.data.0;
     let mut gp = [[0.0_f64; 12]; 12];
     for (gp_column, p_column) in gp.iter_mut().zip(pm.iter()) {
+        // A local accumulator stays in registers over the k loop.
+        let mut column = [0.0_f64; 12];
         for &k in &lin.active {
             let pkj = p_column[k];
-            for (v, gki) in gp_column.iter_mut().zip(g[k].iter()) {
+            for (v, gki) in column.iter_mut().zip(g[k].iter()) {
                 *v += gki * pkj;
             }
         }
+        *gp_column = column;
     }
     // GP + (GP)ᵀ is bitwise symmetric (a sum commutes), so P stays exactly symmetric.
     for j in 0..12 {
