@@ -265,8 +265,7 @@ impl Sensor {
     }
 
     /// Sample the true state at plant step `k` if a sample is due. Every due sample consumes the
-    /// same draws (walk, dropout, noise) whether or not it is lost, so streams stay aligned; a
-    /// draw whose σ (or dropout probability) is zero would be multiplied away and is not taken.
+    /// same draws (walk, dropout, noise) whether or not it is lost, so streams stay aligned.
     pub fn sample(&mut self, k: usize, truth: &State) {
         if !k.is_multiple_of(self.period_steps) {
             return;
@@ -276,23 +275,14 @@ impl Sensor {
         let dt = self.period_steps as f64 * self.step_s;
         if k > 0 {
             for i in 0..n {
-                let sigma = self.spec.bias_random_walk[i];
-                if sigma > 0.0 {
-                    self.walk[i] += sigma * dt.sqrt() * self.stream.normal();
-                }
+                self.walk[i] += self.spec.bias_random_walk[i] * dt.sqrt() * self.stream.normal();
             }
         }
-        let p = self.spec.dropout_probability;
-        let lost = p > 0.0 && self.stream.uniform() < p;
+        let lost = self.stream.uniform() < self.spec.dropout_probability;
         let mut values = [0.0; 3];
         let mut noise_std = [0.0; 3];
         for (i, &s) in kind.state_indices().iter().enumerate() {
-            let sigma = self.spec.noise_std[i];
-            let noise = if sigma > 0.0 {
-                sigma * self.stream.normal()
-            } else {
-                0.0
-            };
+            let noise = self.spec.noise_std[i] * self.stream.normal();
             values[i] = truth[s] + self.spec.bias[i] + self.walk[i] + noise;
             if kind.is_angle(i) {
                 values[i] = wrap_angle_in_range(values[i]);
