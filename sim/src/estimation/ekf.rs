@@ -960,6 +960,78 @@ mod tests {
         assert!(relative < 1e-12, "{relative:e}");
     }
 
+    /// The hand-written Cholesky NEES against nalgebra's factorisation and solve, and NaN for a
+    /// covariance that is not positive definite.
+    #[test]
+    fn nees_is_the_quadratic_form_of_the_inverse_covariance() {
+        let mut noise = RandomStream::new(3, 5);
+        for _ in 0..20 {
+            let root = Covariance::from_fn(|_, _| noise.normal());
+            let p = root * root.transpose() + Covariance::identity() * 0.1;
+            let e = State::from_fn(|_, _| noise.normal());
+            let expected = e.dot(&p.cholesky().unwrap().solve(&e));
+            let got = nees(&e, &p);
+            assert!(
+                (got - expected).abs() <= 1e-9 * expected,
+                "{got} vs {expected}"
+            );
+        }
+        let mut p = Covariance::identity();
+        p[(4, 4)] = -1.0;
+        assert!(nees(&State::repeat(1.0), &p).is_nan());
+    }
+
+    /// One batch of several samples equals the same samples fused one scalar channel at a time
+    /// (P − P_s·P_sᵀ/S per channel), bit for bit, and leaves P exactly symmetric.
+    #[test]
+    fn a_batch_update_is_the_sequence_of_scalar_updates() {
+        let mut noise = RandomStream::new(8, 2);
+        let root = Covariance::from_fn(|_, _| 0.1 * noise.normal());
+        let p0 = root * root.transpose() + Covariance::identity() * 0.01;
+        let x0 = State::from_fn(|_, _| 0.1 * noise.normal());
+        let sample = |kind, values: [f64; 3]| Measurement {
+            kind,
+            sensor: 0,
+            sampled_step: 0,
+            values,
+            noise_std: [0.05, 0.02, 0.03],
+        };
+        let samples = [
+            sample(SensorKind::Ahrs, [0.1, -0.2, 3.1]),
+            sample(SensorKind::Gyro, [0.01, 0.02, -0.03]),
+            sample(SensorKind::Usbl, [0.5, 0.4, -0.1]),
+            sample(SensorKind::Depth, [0.2, 0.0, 0.0]),
+            sample(SensorKind::Dvl, [0.3, 0.1, 0.0]),
+        ];
+        let (mut x, mut p) = (x0, p0);
+        update(&mut x, &mut p, &samples);
+        let (mut xs, mut ps) = (x0, p0);
+        for m in &samples {
+            for (c, &s) in m.kind.state_indices().iter().enumerate() {
+                let var = ps[(s, s)] + m.noise_std[c] * m.noise_std[c];
+                let mut innovation = m.values[c] - xs[s];
+                if m.kind.is_angle(c) {
+                    innovation = wrap_angle_in_range(innovation);
+                }
+                let column = ps.column(s).into_owned();
+                xs += column * (innovation / var);
+                ps -= column * column.transpose() / var;
+            }
+        }
+        assert_eq!(p, p.transpose());
+        assert!((x - xs).amax() < 1e-12, "{}", (x - xs).amax());
+        assert!((p - ps).amax() < 1e-12 * p0.amax(), "{}", (p - ps).amax());
+        // Thirteen channels: more than one batch.
+        let mut many = samples.to_vec();
+        many.push(samples[0]);
+        let (mut x2, mut p2) = (x0, p0);
+        update(&mut x2, &mut p2, &many);
+        let (mut x3, mut p3) = (x0, p0);
+        update(&mut x3, &mut p3, &many[..4]);
+        update(&mut x3, &mut p3, &many[4..]);
+        assert_eq!((x2, p2), (x3, p3));
+    }
+
     #[test]
     fn bad_settings_name_the_field() {
         let mut s = EkfSettings::default();
