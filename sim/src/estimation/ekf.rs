@@ -4,10 +4,11 @@
 //! Measurements arrive asynchronously from any set of sensors, at their own rates and late by their
 //! latencies: a late sample is applied at the step it was taken and the filter replays the steps
 //! since through the stored linearisations (covariance exactly, the mean's correction to first
-//! order), re-applying the samples fused meanwhile. The mean is integrated every plant step; the
-//! covariance only when a sample or the caller needs it, over at most `covariance_period_s` at a
-//! time. Covariance updates are in Joseph form, one scalar channel at a time (the sensor noise is
-//! diagonal), each term bitwise symmetric in (i, j), so it stays exactly symmetric (and
+//! order), re-applying the samples fused meanwhile. The mean is integrated every plant step (Heun
+//! by default, RK4 on request); the covariance only when a sample or the caller needs it, over at
+//! most `covariance_period_s` at a time. Covariance updates are one scalar channel at a time (the
+//! sensor noise is diagonal), the Joseph form's rank-one term P − k·kᵀ, the channels of a step in
+//! one pass over P, each term bitwise symmetric in (i, j), so P stays exactly symmetric (and
 //! positive definite).
 
 use std::collections::VecDeque;
