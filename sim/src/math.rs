@@ -9,8 +9,14 @@ pub fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
 
 /// Wrap an angle to (−π, π].
 pub fn wrap_angle(angle: f64) -> f64 {
-    use std::f64::consts::PI;
-    let mut a = angle.rem_euclid(2.0 * PI);
+    use std::f64::consts::{PI, TAU};
+    // Within one turn the remainder of rem_euclid is the angle itself (fmod is exact), so skip
+    // the costly fmod; the result is the same bits.
+    let mut a = if angle.abs() < TAU {
+        if angle < 0.0 { angle + TAU } else { angle }
+    } else {
+        angle.rem_euclid(TAU)
+    };
     if a > PI {
         a -= 2.0 * PI;
     }
