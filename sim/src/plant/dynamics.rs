@@ -87,6 +87,9 @@ fn hydrostatic_force_trig(body: &RigidBody, [sf, cf, st, ct]: [f64; 4]) -> Vecto
 }
 
 /// Linear plus quadratic damping f_d(ν_r) = D_l·ν_r + D_q·ν_r⊙|ν_r|, eq. (10).
+// Inlined into the equations of motion: a call returning a Vector6 through memory costs more than
+// a tenth of its arithmetic at every RK4 stage.
+#[inline(always)]
 pub fn damping_force(body: &RigidBody, nu_r: &Vector6<f64>) -> Vector6<f64> {
     let linear = body.linear_damping * nu_r;
     // The Kaxan has no quadratic damping (38g): skip the term rather than add zeros.
@@ -200,6 +203,7 @@ pub fn relative_velocity(
 
 /// C_B(ν)ν + C_A(ν_r)ν_r of eq. (11a), from cross products rather than the matrices of
 /// (11b)-(11c) (the same force, a fraction of the arithmetic; a test checks they agree).
+#[inline(always)]
 pub fn coriolis_force(body: &RigidBody, nu: &Vector6<f64>, nu_r: &Vector6<f64>) -> Vector6<f64> {
     let v = nu.fixed_rows::<3>(0).into_owned();
     let w = nu.fixed_rows::<3>(3).into_owned();
@@ -209,12 +213,14 @@ pub fn coriolis_force(body: &RigidBody, nu: &Vector6<f64>, nu_r: &Vector6<f64>) 
     let rigid_linear = -m * v.cross(&w) - m * w.cross(&r_g.cross(&w));
     let rigid_angular =
         -m * v.cross(&v) + m * r_g.cross(&w.cross(&v)) - (body.inertia_origin * w).cross(&w);
-    // (11c) with a = M_A,11 v_r + M_A,12 ω_r and b = M_A,21 v_r + M_A,22 ω_r.
+    // (11c) with a = M_A,11 v_r + M_A,12 ω_r and b = M_A,21 v_r + M_A,22 ω_r, both at once from the
+    // 6×3 column blocks of M_A: the same products summed in the same order as the four 3×3 blocks.
     let a_m = &body.added_mass;
     let v_r = nu_r.fixed_rows::<3>(0).into_owned();
     let w_r = nu_r.fixed_rows::<3>(3).into_owned();
-    let a: Vector3<f64> = a_m.fixed_view::<3, 3>(0, 0) * v_r + a_m.fixed_view::<3, 3>(0, 3) * w_r;
-    let b: Vector3<f64> = a_m.fixed_view::<3, 3>(3, 0) * v_r + a_m.fixed_view::<3, 3>(3, 3) * w_r;
+    let ab: Vector6<f64> = a_m.fixed_columns::<3>(0) * v_r + a_m.fixed_columns::<3>(3) * w_r;
+    let a = ab.fixed_rows::<3>(0).into_owned();
+    let b = ab.fixed_rows::<3>(3).into_owned();
     let added_linear = -a.cross(&w_r);
     let added_angular = -a.cross(&v_r) - b.cross(&w_r);
     let linear = rigid_linear + added_linear;
