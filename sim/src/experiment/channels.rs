@@ -14,7 +14,7 @@ use crate::control::{ForceTransform, body_force_4dof};
 use crate::experiment::scenario::{AllocationSpec, ControllerSpec, Scenario};
 use crate::math::wrap_angle;
 use crate::plant::dynamics::Attitude;
-use crate::plant::thrusters::{THRUSTERS, ThrustCommand, Thrusters};
+use crate::plant::thrusters::{MAX_THRUSTERS, THRUSTERS, ThrustCommand, Thrusters};
 use crate::reference::ReferenceSample;
 
 /// What the loop writes into a channel at a logged sample: one component of one of its signals.
@@ -420,23 +420,68 @@ pub struct Sample<'a> {
     pub estimate: Option<&'a [f64]>,
 }
 
-impl Sample<'_> {
-    fn value(&self, signal: Signal, component: usize) -> f64 {
-        match signal {
-            Signal::Time => self.time,
-            Signal::State => self.state[component],
-            Signal::ReferencePosition => self.reference.position[component],
-            Signal::ReferenceVelocity => self.reference.velocity[component],
-            Signal::TrackingError => self.error[component],
-            Signal::ForceInertial => self.force_inertial[component],
-            Signal::DesiredThrust => self.command.desired_thrust[component],
-            Signal::Thrust => self.command.thrust[component],
-            Signal::Voltage => self.command.voltage[component],
-            Signal::PayloadsHeld => self.payloads_held as f64,
-            Signal::Estimate => self.estimate.map_or(f64::NAN, |e| e[component]),
-            Signal::RollPitchError => -self.state[3 + component],
-            Signal::RollPitchForce => self.roll_pitch_force[component],
+impl Signal {
+    /// Where the signal's component 0 sits in a [`Frame`].
+    const fn frame_offset(self) -> usize {
+        match self {
+            Signal::Time => 0,
+            Signal::State => 1,
+            Signal::ReferencePosition => 13,
+            Signal::ReferenceVelocity => 17,
+            Signal::TrackingError => 21,
+            Signal::ForceInertial => 25,
+            Signal::DesiredThrust => 29,
+            Signal::Thrust => 29 + MAX_THRUSTERS,
+            Signal::Voltage => 29 + 2 * MAX_THRUSTERS,
+            Signal::PayloadsHeld => 29 + 3 * MAX_THRUSTERS,
+            Signal::Estimate => 30 + 3 * MAX_THRUSTERS,
+            Signal::RollPitchError => 42 + 3 * MAX_THRUSTERS,
+            Signal::RollPitchForce => 44 + 3 * MAX_THRUSTERS,
         }
+    }
+}
+
+/// Every signal of one logged sample laid out flat (see [`Signal::frame_offset`]), so a channel is
+/// one index into it rather than a lookup per value.
+const FRAME_LEN: usize = 46 + 3 * MAX_THRUSTERS;
+type Frame = [f64; FRAME_LEN];
+
+impl Sample<'_> {
+    /// The sample's signals, flat: what each channel's offset reads. Constant ranges, so each
+    /// copy is a few moves rather than a `memcpy` call.
+    fn frame(&self) -> Frame {
+        const STATE: usize = Signal::State.frame_offset();
+        const REFERENCE: usize = Signal::ReferencePosition.frame_offset();
+        const REFERENCE_RATE: usize = Signal::ReferenceVelocity.frame_offset();
+        const ERROR: usize = Signal::TrackingError.frame_offset();
+        const FORCE: usize = Signal::ForceInertial.frame_offset();
+        const DESIRED: usize = Signal::DesiredThrust.frame_offset();
+        const THRUST: usize = Signal::Thrust.frame_offset();
+        const VOLTAGE: usize = Signal::Voltage.frame_offset();
+        const HELD: usize = Signal::PayloadsHeld.frame_offset();
+        const ESTIMATE: usize = Signal::Estimate.frame_offset();
+        const ROLL_PITCH_ERROR: usize = Signal::RollPitchError.frame_offset();
+        const ROLL_PITCH_FORCE: usize = Signal::RollPitchForce.frame_offset();
+        const M: usize = MAX_THRUSTERS;
+        let mut f = [0.0; FRAME_LEN];
+        f[Signal::Time.frame_offset()] = self.time;
+        f[STATE..STATE + 12].copy_from_slice(&self.state[..12]);
+        f[REFERENCE..REFERENCE + 4].copy_from_slice(self.reference.position.as_slice());
+        f[REFERENCE_RATE..REFERENCE_RATE + 4].copy_from_slice(self.reference.velocity.as_slice());
+        f[ERROR..ERROR + 4].copy_from_slice(self.error.as_slice());
+        f[FORCE..FORCE + 4].copy_from_slice(self.force_inertial.as_slice());
+        f[DESIRED..DESIRED + M].copy_from_slice(self.command.desired_thrust.as_slice());
+        f[THRUST..THRUST + M].copy_from_slice(self.command.thrust.as_slice());
+        f[VOLTAGE..VOLTAGE + M].copy_from_slice(self.command.voltage.as_slice());
+        f[HELD] = self.payloads_held as f64;
+        match self.estimate {
+            Some(estimate) => f[ESTIMATE..ESTIMATE + 12].copy_from_slice(&estimate[..12]),
+            None => f[ESTIMATE..ESTIMATE + 12].fill(f64::NAN),
+        }
+        f[ROLL_PITCH_ERROR] = -self.state[3];
+        f[ROLL_PITCH_ERROR + 1] = -self.state[4];
+        f[ROLL_PITCH_FORCE..ROLL_PITCH_FORCE + 2].copy_from_slice(self.roll_pitch_force);
+        f
     }
 }
 
@@ -444,6 +489,8 @@ impl Sample<'_> {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ChannelSet {
     channels: Vec<Channel>,
+    /// Per channel, where its value sits in a [`Frame`].
+    frame_offsets: Vec<usize>,
 }
 
 impl ChannelSet {
@@ -464,7 +511,14 @@ impl ChannelSet {
                 production: group.production,
             }));
         }
-        Self { channels }
+        let frame_offsets = channels
+            .iter()
+            .map(|c| c.signal.frame_offset() + c.component)
+            .collect();
+        Self {
+            channels,
+            frame_offsets,
+        }
     }
 
     /// The channels of the paper's vehicle (four thrusters), the shape of every run today.
@@ -552,14 +606,13 @@ impl ChannelSet {
         names
     }
 
-    /// Write one row of the trace from the loop's values.
-    pub fn record(&self, sample: &Sample, row: &mut Vec<f64>) {
-        row.clear();
-        row.extend(
-            self.channels
-                .iter()
-                .map(|c| sample.value(c.signal, c.component)),
-        );
+    /// Append one row to `columns` (one per channel, in order) from the loop's values.
+    pub fn record(&self, sample: &Sample, columns: &mut [Vec<f64>]) {
+        debug_assert_eq!(columns.len(), self.frame_offsets.len());
+        let frame = sample.frame();
+        for (column, &at) in columns.iter_mut().zip(&self.frame_offsets) {
+            column.push(frame[at]);
+        }
     }
 
     /// The values of a derived `channel` over a trace's rows, from its sources: the same
@@ -650,6 +703,31 @@ mod tests {
             assert!(!names[..k].contains(name), "{name} twice");
         }
         assert_eq!(set.len(), 42);
+    }
+
+    #[test]
+    fn the_frame_lays_every_signal_out_once_without_overlap() {
+        let widths = [
+            (Signal::Time, 1),
+            (Signal::State, 12),
+            (Signal::ReferencePosition, 4),
+            (Signal::ReferenceVelocity, 4),
+            (Signal::TrackingError, 4),
+            (Signal::ForceInertial, 4),
+            (Signal::DesiredThrust, MAX_THRUSTERS),
+            (Signal::Thrust, MAX_THRUSTERS),
+            (Signal::Voltage, MAX_THRUSTERS),
+            (Signal::PayloadsHeld, 1),
+            (Signal::Estimate, 12),
+            (Signal::RollPitchError, 2),
+            (Signal::RollPitchForce, 2),
+        ];
+        let mut next = 0;
+        for (signal, width) in widths {
+            assert_eq!(signal.frame_offset(), next, "{signal:?}");
+            next += width;
+        }
+        assert_eq!(next, FRAME_LEN);
     }
 
     #[test]

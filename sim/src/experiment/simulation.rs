@@ -188,13 +188,13 @@ struct Simulation<'a> {
     last_body_force: Vector6<f64>,
     /// Major-step controller calls so far.
     major_calls: usize,
-    /// The last reference sample: RK4's second and third stages share their time.
+    /// The last reference sample: RK4's second and third stages share their time, and the fourth
+    /// stage's t + dt is often bit for bit the next step's (k + 1)·dt.
     last_reference: std::cell::Cell<(f64, ReferenceSample)>,
     metrics: MetricsAccumulator,
     stopwatch: Stopwatch,
-    /// The trace's columns, and the row buffer they are written into at each logged sample.
+    /// The trace's columns, written at each logged sample.
     channels: ChannelSet,
-    row: Vec<f64>,
     trace: Trace,
     /// Steady current plus its time-varying part, advanced once per step.
     current_process: CurrentProcess,
@@ -272,7 +272,6 @@ impl<'a> Simulation<'a> {
                 scenario.control.dofs == ControlledDofs::All,
             ),
             stopwatch,
-            row: Vec::with_capacity(channels.len()),
             trace: Trace::new(
                 channels.names(),
                 steps / scenario.simulation.trace_decimation + 2,
@@ -327,7 +326,7 @@ impl<'a> Simulation<'a> {
             }
             self.advance(k, &mut state, &output, &mut next_event);
             k += 1;
-            if !state.iter().all(|v| v.is_finite()) || dynamics_out_of_range(&state) {
+            if dynamics_out_of_range(&state) {
                 unstable_onset.get_or_insert(k as f64 * dt);
                 break;
             }
@@ -681,17 +680,37 @@ impl<'a> Simulation<'a> {
         major: &LoopOutput,
     ) -> Augmented {
         let per_stage = self.scenario.control.evaluation == Evaluation::PerStage;
-        let mut next = dynamics::rk4_step(state, dt, |stage, offset, x| {
-            // The loop output was evaluated at this very (time, state) at stage 0, and at every stage
-            // when evaluating per stage.
+        // The classical RK4 of `dynamics::rk4_step`, element by element in its order, over the
+        // entries that move only (the rest stay exactly zero): k₁…k₄ are folded into one sum
+        // ((k₁ + 2k₂) + 2k₃) + k₄ as they come, and each stage's state built in place.
+        let active = self.active_entries();
+        let half = 0.5 * dt;
+        let mut x = *state;
+        let mut d = Augmented::zeros();
+        let mut sum = Augmented::zeros();
+        for stage in 0..4 {
+            let offset = [0.0, half, half, dt][stage];
+            // The loop output was evaluated at this very (time, state) at stage 0, and at every
+            // stage when evaluating per stage.
             let at_this_point = stage == 0 || per_stage;
             if stage > 0 && per_stage {
-                let output = self.evaluate(stage, time + offset, x, true);
-                self.augmented_derivative(stage, time + offset, x, &output, at_this_point)
+                let output = self.evaluate(stage, time + offset, &x, true);
+                self.augmented_derivative(stage, time + offset, &x, &output, at_this_point, &mut d);
             } else {
-                self.augmented_derivative(stage, time + offset, x, major, at_this_point)
+                self.augmented_derivative(stage, time + offset, &x, major, at_this_point, &mut d);
             }
-        });
+            for range in active.clone() {
+                rk4_fold(
+                    stage,
+                    [half, dt],
+                    &state.as_slice()[range.clone()],
+                    &d.as_slice()[range.clone()],
+                    &mut sum.as_mut_slice()[range.clone()],
+                    &mut x.as_mut_slice()[range],
+                );
+            }
+        }
+        let mut next = x;
         if let Some(controller) = self.actuation.integrated() {
             let n = self.controller_states;
             let mut continuous: [f64; MAX_CONTROLLER_STATES] =
@@ -711,14 +730,14 @@ impl<'a> Simulation<'a> {
         x: &Augmented,
         output: &LoopOutput,
         at_this_point: bool,
-    ) -> Augmented {
+        d: &mut Augmented,
+    ) {
         let plant: State = x.fixed_rows::<12>(0).into_owned();
         let attitude = if at_this_point {
             output.attitude
         } else {
             Attitude::new(&dynamics::pose(&plant))
         };
-        let mut d = Augmented::zeros();
         let body_force = if self.thruster_dynamics.is_none() {
             output.body_force
         } else {
@@ -746,14 +765,12 @@ impl<'a> Simulation<'a> {
                 // With an estimator the controller's states integrate what it saw at the step start.
                 let (pose, velocity, pose_rate) = match &self.estimate_view {
                     Some(v) => (v.pose, v.velocity, v.pose_rate),
-                    None => {
-                        let velocity = dynamics::velocity(&plant);
-                        (
-                            dynamics::pose(&plant),
-                            velocity,
-                            attitude.pose_rate(&velocity),
-                        )
-                    }
+                    // η̇ = J(η)ν is the plant rate's first half, computed just above.
+                    None => (
+                        dynamics::pose(&plant),
+                        dynamics::velocity(&plant),
+                        plant_rate.fixed_rows::<6>(0).into_owned(),
+                    ),
                 };
                 let (reference, error, error_rate) = if at_this_point {
                     (
@@ -787,7 +804,17 @@ impl<'a> Simulation<'a> {
                 }
             }
         }
-        d
+    }
+
+    /// The entries of the augmented state that move: the plant, the controller's continuous states
+    /// and, with thruster dynamics, the thrust states. The others are zero throughout.
+    fn active_entries(&self) -> [std::ops::Range<usize>; 2] {
+        let thrust = if self.thruster_dynamics.is_none() {
+            THRUST_STATE..THRUST_STATE
+        } else {
+            THRUST_STATE..THRUST_STATE + MAX_THRUSTERS
+        };
+        [0..12 + self.controller_states, thrust]
     }
 
     fn record(&mut self, k: usize, time: f64, state: &Augmented, output: &LoopOutput, last: bool) {
@@ -829,8 +856,7 @@ impl<'a> Simulation<'a> {
             payloads_held: self.held.len(),
             estimate: self.estimate.as_ref().map(|e| e.as_slice()),
         };
-        self.channels.record(&sample, &mut self.row);
-        self.trace.push(&self.row);
+        self.channels.record(&sample, &mut self.trace.data);
     }
 
     /// The first time a stability criterion is broken, if now.
@@ -843,8 +869,43 @@ impl<'a> Simulation<'a> {
     }
 }
 
+/// Stage `stage` of RK4 on a run of entries: its derivative `k` folded into `sum` (the weighted
+/// sum ((k₁ + 2k₂) + 2k₃) + k₄ of `dynamics::rk4_step`, in its order) and the next stage's state
+/// (or, after the fourth, the step's result) written to `x`. Whole-slice loops, so they vectorise.
+fn rk4_fold(
+    stage: usize,
+    [half, dt]: [f64; 2],
+    state: &[f64],
+    k: &[f64],
+    sum: &mut [f64],
+    x: &mut [f64],
+) {
+    let entries = state.iter().zip(k).zip(sum.iter_mut()).zip(x.iter_mut());
+    match stage {
+        0 => entries.for_each(|(((s, k), sum), x)| {
+            *sum = *k;
+            *x = s + k * half;
+        }),
+        1 => entries.for_each(|(((s, k), sum), x)| {
+            *sum += k * 2.0;
+            *x = s + k * half;
+        }),
+        2 => entries.for_each(|(((s, k), sum), x)| {
+            *sum += k * 2.0;
+            *x = s + k * dt;
+        }),
+        _ => entries.for_each(|(((s, k), sum), x)| *x = s + (*sum + k) * (dt / 6.0)),
+    }
+}
+
+/// A state the run cannot go on from: not finite, beyond 1e9 anywhere, or tilted past
+/// [`HARD_TILT_LIMIT_RAD`]. One branch-free pass over the slice (nalgebra's iterator costs 7 % of a run).
 fn dynamics_out_of_range(state: &Augmented) -> bool {
-    state[4].abs() > HARD_TILT_LIMIT_RAD || state.iter().any(|v| v.abs() > 1e9)
+    let in_range = state
+        .as_slice()
+        .iter()
+        .fold(true, |ok, v| ok & (v.abs() <= 1e9));
+    !in_range || state[4].abs() > HARD_TILT_LIMIT_RAD
 }
 
 fn build_actuation(
