@@ -447,41 +447,39 @@ const FRAME_LEN: usize = 46 + 3 * MAX_THRUSTERS;
 type Frame = [f64; FRAME_LEN];
 
 impl Sample<'_> {
-    /// The sample's signals, flat: what each channel's offset reads. Constant ranges, so each
-    /// copy is a few moves rather than a `memcpy` call.
+    /// The sample's signals, flat: what each channel's offset reads.
     fn frame(&self) -> Frame {
-        const STATE: usize = Signal::State.frame_offset();
-        const REFERENCE: usize = Signal::ReferencePosition.frame_offset();
-        const REFERENCE_RATE: usize = Signal::ReferenceVelocity.frame_offset();
-        const ERROR: usize = Signal::TrackingError.frame_offset();
-        const FORCE: usize = Signal::ForceInertial.frame_offset();
-        const DESIRED: usize = Signal::DesiredThrust.frame_offset();
-        const THRUST: usize = Signal::Thrust.frame_offset();
-        const VOLTAGE: usize = Signal::Voltage.frame_offset();
-        const HELD: usize = Signal::PayloadsHeld.frame_offset();
-        const ESTIMATE: usize = Signal::Estimate.frame_offset();
-        const ROLL_PITCH_ERROR: usize = Signal::RollPitchError.frame_offset();
-        const ROLL_PITCH_FORCE: usize = Signal::RollPitchForce.frame_offset();
-        const M: usize = MAX_THRUSTERS;
-        let mut f = [0.0; FRAME_LEN];
-        f[Signal::Time.frame_offset()] = self.time;
-        f[STATE..STATE + 12].copy_from_slice(&self.state[..12]);
-        f[REFERENCE..REFERENCE + 4].copy_from_slice(self.reference.position.as_slice());
-        f[REFERENCE_RATE..REFERENCE_RATE + 4].copy_from_slice(self.reference.velocity.as_slice());
-        f[ERROR..ERROR + 4].copy_from_slice(self.error.as_slice());
-        f[FORCE..FORCE + 4].copy_from_slice(self.force_inertial.as_slice());
-        f[DESIRED..DESIRED + M].copy_from_slice(self.command.desired_thrust.as_slice());
-        f[THRUST..THRUST + M].copy_from_slice(self.command.thrust.as_slice());
-        f[VOLTAGE..VOLTAGE + M].copy_from_slice(self.command.voltage.as_slice());
-        f[HELD] = self.payloads_held as f64;
+        let mut frame = [0.0; FRAME_LEN];
+        let mut put = |signal: Signal, values: &[f64]| {
+            let at = signal.frame_offset();
+            frame[at..at + values.len()].copy_from_slice(values);
+        };
+        put(Signal::Time, &[self.time]);
+        put(Signal::State, &self.state[..12]);
+        put(
+            Signal::ReferencePosition,
+            self.reference.position.as_slice(),
+        );
+        put(
+            Signal::ReferenceVelocity,
+            self.reference.velocity.as_slice(),
+        );
+        put(Signal::TrackingError, self.error.as_slice());
+        put(Signal::ForceInertial, self.force_inertial.as_slice());
+        put(
+            Signal::DesiredThrust,
+            self.command.desired_thrust.as_slice(),
+        );
+        put(Signal::Thrust, self.command.thrust.as_slice());
+        put(Signal::Voltage, self.command.voltage.as_slice());
+        put(Signal::PayloadsHeld, &[self.payloads_held as f64]);
         match self.estimate {
-            Some(estimate) => f[ESTIMATE..ESTIMATE + 12].copy_from_slice(&estimate[..12]),
-            None => f[ESTIMATE..ESTIMATE + 12].fill(f64::NAN),
+            Some(estimate) => put(Signal::Estimate, &estimate[..12]),
+            None => put(Signal::Estimate, &[f64::NAN; 12]),
         }
-        f[ROLL_PITCH_ERROR] = -self.state[3];
-        f[ROLL_PITCH_ERROR + 1] = -self.state[4];
-        f[ROLL_PITCH_FORCE..ROLL_PITCH_FORCE + 2].copy_from_slice(self.roll_pitch_force);
-        f
+        put(Signal::RollPitchError, &[-self.state[3], -self.state[4]]);
+        put(Signal::RollPitchForce, self.roll_pitch_force);
+        frame
     }
 }
 
