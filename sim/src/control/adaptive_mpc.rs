@@ -53,6 +53,13 @@ pub struct AdaptiveMpcSettings {
     pub pem: PemSettings,
     /// Which fits are accepted.
     pub guard: IdentificationGuard,
+    /// With `control.dofs: all`, identify the roll and pitch rows too. Default false: held at zero
+    /// by the MPC itself, φ and θ are barely excited and their torques are the feedback of their
+    /// own state, so a fit trades the input gains against the unmodelled couplings (on the Heavy
+    /// it finds negative torque gains) and the guard rejects every fit; their rows keep the
+    /// hydrostatic model of the bare vehicle (or the payload-switched one).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub identify_roll_pitch: bool,
 }
 
 /// When the identification data are cleared.
@@ -91,6 +98,7 @@ impl Default for AdaptiveMpcSettings {
             rls: RlsSettings::default(),
             pem: PemSettings::default(),
             guard: IdentificationGuard::default(),
+            identify_roll_pitch: false,
         }
     }
 }

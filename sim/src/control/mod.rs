@@ -9,16 +9,20 @@
 //! their derivative. Discrete states (a per-call accumulator, an MPC plan) live in the controller.
 
 pub mod adaptive_mpc;
+pub mod adaptive_mpc_6dof;
 pub mod allocation;
 pub mod external;
 pub mod linear_model;
+pub mod linear_model_6dof;
 pub mod mpc;
+pub mod mpc_6dof;
 pub mod open_loop;
 pub mod pid;
 pub mod qp;
 pub mod schedule;
 pub mod sliding_mode;
 pub mod system_id;
+pub mod system_id_6dof;
 
 use nalgebra::{Vector3, Vector4, Vector6};
 use serde::{Deserialize, Serialize};
@@ -50,6 +54,9 @@ pub struct ControlInput<'a> {
     /// Generalised force actually applied over the previous plant step (after saturation and the
     /// thrusters' forward fit), mapped to the inertial frame over {X, Y, Z, N} (for identification).
     pub applied_force_inertial: Vector4<f64>,
+    /// The same force in the body frame over all six DOFs, τ = [X Y Z K M N] (for the 6-DOF
+    /// identification, which maps it to the inertial frame itself).
+    pub applied_body_force: Vector6<f64>,
     /// Plant integration step (s).
     pub plant_step: f64,
     /// 0 at the start of a plant step (a major step: discrete controllers update only here); 1-3 at
@@ -101,6 +108,13 @@ pub trait Controller: Send {
     /// The plant's payload changed.
     fn on_payload_change(&mut self, _change: &PayloadChange) {}
 
+    /// [K_η, M_η] of τ_η,d for controllers that control roll and pitch themselves (the 6-DOF MPC
+    /// and adaptive MPC with `control.dofs: all`), held since the last `evaluate`; `None` leaves
+    /// them to `control.roll_pitch_hold`.
+    fn roll_pitch_force(&self) -> Option<[f64; 2]> {
+        None
+    }
+
     /// End-of-run figures.
     fn report(&self) -> ControllerReport {
         ControllerReport::default()
@@ -119,6 +133,10 @@ pub struct ControllerContext<'a> {
     pub thrusters: &'a crate::plant::thrusters::Thrusters,
     /// The run's clock, for controllers that report their compute time.
     pub stopwatch: crate::stopwatch::Stopwatch,
+    /// The controlled DOFs (`control.dofs`): `all` selects the 6-DOF MPC and adaptive MPC.
+    pub dofs: allocation::ControlledDofs,
+    /// The scenario's eq. (21) map (`control.force_transform`).
+    pub force_transform: ForceTransform,
 }
 
 /// Inertial → body force map of eq. (21) (a scenario's `control.force_transform`).
@@ -127,6 +145,23 @@ pub struct ControllerContext<'a> {
 pub enum ForceTransform {
     Transpose,
     Inverse,
+}
+
+/// τ_η over all six DOFs from an applied body force: the inverse of [`body_force_6dof`]
+/// (J⁻ᵀ after Jᵀ, J after J⁻¹).
+pub fn inertial_force_6dof(
+    transform: ForceTransform,
+    attitude: &Attitude,
+    body_force: &Vector6<f64>,
+) -> Vector6<f64> {
+    let j = attitude.jacobian();
+    match transform {
+        ForceTransform::Transpose => j
+            .transpose()
+            .try_inverse()
+            .map_or_else(Vector6::zeros, |inverse| inverse * body_force),
+        ForceTransform::Inverse => j * body_force,
+    }
 }
 
 /// Tracking error (20a)-(20b) over {x, y, z, ψ}; the yaw error wrapped to (−π, π].

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::control::linear_model::{
     AuthorsModel, DiscreteModel, INPUTS, LinearModel, ModelMatrices, STATES, StateVector,
 };
+use crate::control::mpc_6dof::RollPitchWeights;
 use crate::control::qp::{MpcQp, QpFailure, QpOutcome, QpSpec};
 use crate::control::{
     ControlInput, Controller, ControllerContext, ControllerReport, PayloadChange,
@@ -74,6 +75,9 @@ pub struct MpcSettings {
     pub solver: SolverSettings,
     /// Measure the controller's computing time per MPC update (metrics only). Default true.
     pub record_timing: bool,
+    /// Weights of roll and pitch, used only by the 6-DOF MPC (`control.dofs: all`).
+    #[serde(skip_serializing_if = "RollPitchWeights::is_default")]
+    pub roll_pitch: RollPitchWeights,
 }
 
 /// The reference the cost compares the prediction y(k+i), i = 1..p, with.
@@ -181,6 +185,7 @@ impl Default for MpcSettings {
             constant_input_start: Vec::new(),
             solver: SolverSettings::default(),
             record_timing: true,
+            roll_pitch: RollPitchWeights::default(),
         }
     }
 }
@@ -326,6 +331,9 @@ impl MpcSettings {
             ));
         }
         check::all_finite("constant_input_start", &self.constant_input_start)?;
+        self.roll_pitch
+            .validate()
+            .map_err(|e| e.within("roll_pitch"))?;
         self.solver.validate().map_err(|e| e.within("solver"))
     }
 
@@ -458,6 +466,57 @@ pub(crate) struct MpcStats {
     pub model_rebuilds: u64,
     pub model_rejections: u64,
     pub disturbance: Vec<(f64, Vector4<f64>)>,
+}
+
+impl MpcStats {
+    /// The `mpc_*` metrics and series of a run.
+    pub fn report(&self, report: &mut ControllerReport) {
+        let s = self;
+        let metrics = &mut report.metrics;
+        metrics.push(("mpc_updates".into(), s.updates as f64));
+        if !s.solve_seconds.is_empty() {
+            let mut sorted = s.solve_seconds.clone();
+            sorted.sort_by(f64::total_cmp);
+            let mean = sorted.iter().sum::<f64>() / sorted.len() as f64;
+            metrics.push(("mpc_solve_seconds_mean".into(), mean));
+            metrics.push(("mpc_solve_seconds_median".into(), percentile(&sorted, 0.5)));
+            metrics.push(("mpc_solve_seconds_p99".into(), percentile(&sorted, 0.99)));
+            metrics.push((
+                "mpc_solve_seconds_max".into(),
+                *sorted.last().unwrap_or(&0.0),
+            ));
+        }
+        let iterations = if s.solver_calls > 0 {
+            s.solver_iterations as f64 / s.solver_calls as f64
+        } else {
+            0.0
+        };
+        metrics.push(("mpc_iterations_mean".into(), iterations));
+        metrics.push(("mpc_qp_solved".into(), (s.solver_calls - s.failed) as f64));
+        metrics.push(("mpc_qp_failed".into(), s.failed as f64));
+        metrics.push(("mpc_qp_iteration_limit".into(), s.limited as f64));
+        metrics.push(("mpc_qp_skipped".into(), s.skipped as f64));
+        metrics.push(("mpc_infeasible".into(), s.infeasible as f64));
+        if !s.solve_seconds.is_empty() {
+            // Per MPC update: (time, controller computing time in s), for the solver figure.
+            report.series.push((
+                "mpc_solve_seconds".into(),
+                s.solve_times
+                    .iter()
+                    .copied()
+                    .zip(s.solve_seconds.iter().copied())
+                    .collect(),
+            ));
+        }
+        if !s.disturbance.is_empty() {
+            for (j, name) in ["X", "Y", "Z", "N"].iter().enumerate() {
+                report.series.push((
+                    format!("mpc_disturbance_{name}"),
+                    s.disturbance.iter().map(|(t, d)| (*t, d[j])).collect(),
+                ));
+            }
+        }
+    }
 }
 
 /// Where the state the MPC predicts from comes from (the settings allow one at a time).
@@ -774,51 +833,7 @@ impl MpcCore {
     }
 
     pub fn report(&self, report: &mut ControllerReport) {
-        let s = &self.stats;
-        let metrics = &mut report.metrics;
-        metrics.push(("mpc_updates".into(), s.updates as f64));
-        if !s.solve_seconds.is_empty() {
-            let mut sorted = s.solve_seconds.clone();
-            sorted.sort_by(f64::total_cmp);
-            let mean = sorted.iter().sum::<f64>() / sorted.len() as f64;
-            metrics.push(("mpc_solve_seconds_mean".into(), mean));
-            metrics.push(("mpc_solve_seconds_median".into(), percentile(&sorted, 0.5)));
-            metrics.push(("mpc_solve_seconds_p99".into(), percentile(&sorted, 0.99)));
-            metrics.push((
-                "mpc_solve_seconds_max".into(),
-                *sorted.last().unwrap_or(&0.0),
-            ));
-        }
-        let iterations = if s.solver_calls > 0 {
-            s.solver_iterations as f64 / s.solver_calls as f64
-        } else {
-            0.0
-        };
-        metrics.push(("mpc_iterations_mean".into(), iterations));
-        metrics.push(("mpc_qp_solved".into(), (s.solver_calls - s.failed) as f64));
-        metrics.push(("mpc_qp_failed".into(), s.failed as f64));
-        metrics.push(("mpc_qp_iteration_limit".into(), s.limited as f64));
-        metrics.push(("mpc_qp_skipped".into(), s.skipped as f64));
-        metrics.push(("mpc_infeasible".into(), s.infeasible as f64));
-        if !s.solve_seconds.is_empty() {
-            // Per MPC update: (time, controller computing time in s), for the solver figure.
-            report.series.push((
-                "mpc_solve_seconds".into(),
-                s.solve_times
-                    .iter()
-                    .copied()
-                    .zip(s.solve_seconds.iter().copied())
-                    .collect(),
-            ));
-        }
-        if !s.disturbance.is_empty() {
-            for (j, name) in ["X", "Y", "Z", "N"].iter().enumerate() {
-                report.series.push((
-                    format!("mpc_disturbance_{name}"),
-                    s.disturbance.iter().map(|(t, d)| (*t, d[j])).collect(),
-                ));
-            }
-        }
+        self.stats.report(report);
     }
 }
 

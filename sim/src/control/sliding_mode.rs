@@ -175,6 +175,7 @@ mod tests {
             error_rate: Vector4::zeros(),
             trajectory: &Hold,
             applied_force_inertial: Vector4::zeros(),
+            applied_body_force: Vector6::zeros(),
             plant_step: 0.01,
             stage: 0,
         };

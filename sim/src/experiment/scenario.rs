@@ -490,11 +490,25 @@ impl Scenario {
                 format!("direct needs as many thrusters ({n}) as controlled DOFs"),
             ));
         }
+        // The 6-DOF MPC and adaptive MPC control roll and pitch themselves.
+        let own_roll_pitch = match &self.controller {
+            ControllerSpec::Mpc(m) if control.dofs == ControlledDofs::All => {
+                crate::control::mpc_6dof::validate_for_all_dofs(m)
+                    .map_err(|e| e.within("controller"))?;
+                true
+            }
+            ControllerSpec::Ampc(a) if control.dofs == ControlledDofs::All => {
+                crate::control::adaptive_mpc_6dof::validate_for_all_dofs(a)
+                    .map_err(|e| e.within("controller"))?;
+                true
+            }
+            _ => false,
+        };
         match (&control.dofs, &control.roll_pitch_hold) {
-            (ControlledDofs::All, None) => {
+            (ControlledDofs::All, None) if !own_roll_pitch => {
                 return Err(SpecError::new(
                     "control.roll_pitch_hold",
-                    "is required when control.dofs is all",
+                    "is required when control.dofs is all (except with mpc and ampc, which control roll and pitch)",
                 ));
             }
             (_, Some(hold)) => hold

@@ -4,9 +4,11 @@
 use nalgebra::{SVector, Vector3, Vector4, Vector6};
 
 use crate::control::adaptive_mpc::AdaptiveMpcController;
+use crate::control::adaptive_mpc_6dof::FullAdaptiveMpc;
 use crate::control::allocation::{Allocator, ControlledDofs};
 use crate::control::external::External;
 use crate::control::mpc::MpcController;
+use crate::control::mpc_6dof::FullMpcController;
 use crate::control::open_loop::OpenLoop;
 use crate::control::pid::Pid;
 use crate::control::sliding_mode::SlidingMode;
@@ -230,6 +232,8 @@ impl<'a> Simulation<'a> {
             duration: scenario.simulation.duration_s,
             thrusters: &thrusters,
             stopwatch,
+            dofs: scenario.control.dofs,
+            force_transform: scenario.control.force_transform,
         };
         let actuation =
             build_actuation(&scenario.controller, &context).map_err(|e| e.within("controller"))?;
@@ -579,6 +583,7 @@ impl<'a> Simulation<'a> {
                     error_rate: control_error_rate,
                     trajectory: self.reference.as_ref(),
                     applied_force_inertial: self.applied_force_inertial,
+                    applied_body_force: self.last_body_force,
                     plant_step: self.scenario.simulation.step_s,
                     stage,
                 };
@@ -602,11 +607,15 @@ impl<'a> Simulation<'a> {
             }
             Actuation::Feedback(_) => self.held_force,
         };
-        let roll_pitch_force = match &self.scenario.control.roll_pitch_hold {
-            Some(hold) if self.scenario.control.dofs == ControlledDofs::All => {
-                hold.force(&seen.pose, &seen.pose_rate)
-            }
-            _ => [0.0; 2],
+        let own_roll_pitch = match &self.actuation {
+            Actuation::Feedback(controller) => controller.roll_pitch_force(),
+            _ => None,
+        };
+        let roll_pitch_force = match (own_roll_pitch, &self.scenario.control.roll_pitch_hold) {
+            _ if self.scenario.control.dofs != ControlledDofs::All => [0.0; 2],
+            (Some(force), _) => force,
+            (None, Some(hold)) => hold.force(&seen.pose, &seen.pose_rate),
+            (None, None) => [0.0; 2],
         };
         let direct = match &self.actuation {
             Actuation::Voltages(open_loop) => Some(open_loop.command_at(&self.thrusters, time)),
@@ -776,6 +785,7 @@ impl<'a> Simulation<'a> {
                     error_rate,
                     trajectory: self.reference.as_ref(),
                     applied_force_inertial: self.applied_force_inertial,
+                    applied_body_force: self.last_body_force,
                     plant_step: self.scenario.simulation.step_s,
                     stage,
                 };
@@ -854,7 +864,13 @@ fn build_actuation(
     Ok(match spec {
         ControllerSpec::Pid(s) => Actuation::Feedback(Box::new(Pid::new(s))),
         ControllerSpec::MfHosmc(s) => Actuation::Feedback(Box::new(SlidingMode::new(s))),
+        ControllerSpec::Mpc(s) if context.dofs == ControlledDofs::All => {
+            Actuation::Feedback(Box::new(FullMpcController::new(s, context)?))
+        }
         ControllerSpec::Mpc(s) => Actuation::Feedback(Box::new(MpcController::new(s, context)?)),
+        ControllerSpec::Ampc(s) if context.dofs == ControlledDofs::All => {
+            Actuation::Feedback(Box::new(FullAdaptiveMpc::new(s, context)?))
+        }
         ControllerSpec::Ampc(s) => {
             Actuation::Feedback(Box::new(AdaptiveMpcController::new(s, context)?))
         }

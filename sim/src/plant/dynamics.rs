@@ -64,7 +64,7 @@ pub fn hydrostatic_force(body: &RigidBody, eta: &Vector6<f64>) -> Vector6<f64> {
 }
 
 /// Eq. (9) from (sin φ, cos φ, sin θ, cos θ).
-fn hydrostatic_force_trig(body: &RigidBody, [sf, cf, st, ct]: [f64; 4]) -> Vector6<f64> {
+pub(crate) fn hydrostatic_force_trig(body: &RigidBody, [sf, cf, st, ct]: [f64; 4]) -> Vector6<f64> {
     let (w, b) = (body.weight, body.buoyancy);
     let (xg, yg, zg) = (
         body.center_of_gravity[0],
