@@ -407,3 +407,81 @@ async fn the_comparison_of_an_unfinished_experiment_is_incomplete() {
     assert_eq!(table.columns, ["first (PID)", "second (PID)"]);
     app.stop().await;
 }
+
+/// The REST preset form `{"preset": "paper", "vehicle": "bluerov2_heavy"}` over gRPC: the
+/// `vehicle` field of SubmitRunRequest and SubmitExperimentRequest.
+#[tokio::test]
+async fn a_preset_run_on_the_heavy_is_submitted_with_its_vehicle() {
+    let app = spawn_app().await;
+    let mut grpc = app.grpc().await;
+    let id = grpc
+        .submit_run(pb::SubmitRunRequest {
+            vehicle: "bluerov2_heavy".into(),
+            ..pb_submit_paper("mpc")
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .id;
+    let run = grpc
+        .get_run(pb::GetRunRequest { id })
+        .await
+        .unwrap()
+        .into_inner();
+    let scenario: serde_json::Value = serde_json::from_str(&run.scenario_json).unwrap();
+    let expected = rovlab_sim::experiment::presets::preset_on(
+        "paper",
+        Some("mpc"),
+        None,
+        Some("bluerov2_heavy"),
+    )
+    .unwrap()
+    .to_value();
+    assert_eq!(scenario, expected);
+    assert_eq!(scenario["control"]["dofs"], "all");
+    assert_eq!(run.controller, "MPC");
+
+    let unknown = grpc
+        .submit_run(pb::SubmitRunRequest {
+            vehicle: "submarine".into(),
+            ..pb_submit_paper("pid")
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(unknown.code(), Code::InvalidArgument);
+    assert!(
+        unknown.message().contains("vehicle"),
+        "{}",
+        unknown.message()
+    );
+    let without_preset = grpc
+        .submit_run(pb::SubmitRunRequest {
+            scenario_json: run.scenario_json.clone(),
+            vehicle: "bluerov2_heavy".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(without_preset.code(), Code::InvalidArgument);
+    assert!(without_preset.message().contains("vehicle"));
+
+    let experiment = grpc
+        .submit_experiment(pb::SubmitExperimentRequest {
+            preset: "paper".into(),
+            vehicle: "bluerov2_heavy".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(experiment.run_ids.len(), 5);
+    let first = grpc
+        .get_run(pb::GetRunRequest {
+            id: experiment.run_ids[0].clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let scenario: serde_json::Value = serde_json::from_str(&first.scenario_json).unwrap();
+    assert_eq!(scenario["vehicle"], expected["vehicle"]);
+}
