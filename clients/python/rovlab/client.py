@@ -137,9 +137,11 @@ class Client:
         overrides: Union[None, str, Mapping[str, Any]] = None,
         name: str = "",
         tags: Sequence[str] = (),
+        vehicle: str = "",
     ) -> str:
         """Queues one run, from a whole `scenario` (a dict or its JSON) or a `preset` with a
-        `controller`; `overrides` is a JSON merge patch. Returns the run id."""
+        `controller` (and a `vehicle`: "kaxan", the default, or "bluerov2_heavy"); `overrides` is a
+        JSON merge patch. Returns the run id."""
         if (scenario is None) == (preset is None):
             raise ValueError("give a scenario or a preset (not both)")
         request = pb.SubmitRunRequest(
@@ -150,6 +152,7 @@ class Client:
             overrides_json=_json_text(overrides),
             name=name,
             tags=list(tags),
+            vehicle=vehicle,
         )
         return self._unary("SubmitRun", request).id
 
@@ -166,9 +169,11 @@ class Client:
         name: str = "",
         tags: Sequence[str] = (),
         idempotency_key: str = "",
+        vehicle: str = "",
     ) -> Submitted:
         """Queues a batch: a preset suite, or a base with per-run `runs` patches or a `sweep`;
-        `monte_carlo` ({"runs": N, "seed": S, "vary": [...]}) makes N samples of every column."""
+        `monte_carlo` ({"runs": N, "seed": S, "vary": [...]}) makes N samples of every column;
+        `vehicle` runs a preset on "bluerov2_heavy" instead of the Kaxan."""
         request = pb.SubmitExperimentRequest(
             preset=preset,
             controller=controller,
@@ -180,6 +185,7 @@ class Client:
             name=name,
             tags=list(tags),
             idempotency_key=idempotency_key,
+            vehicle=vehicle,
         )
         submitted = self._unary("SubmitExperiment", request)
         return Submitted(id=submitted.id, run_ids=list(submitted.run_ids))

@@ -39,16 +39,25 @@ ACTION_KINDS = {
     "voltage": pb.ACTION_KIND_VOLTAGE,
 }
 
-#: The observation's values, in order (the server's `OBSERVATION_NAMES`).
-OBSERVATION_NAMES = (
+#: The observation's values before the thrusts, in order (the server's `observation_names`).
+STATE_NAMES = (
     "time", "x", "y", "z", "roll", "pitch", "yaw", "u", "v", "w", "p", "q", "r",
     "ref_x", "ref_y", "ref_z", "ref_psi", "ref_rate_x", "ref_rate_y", "ref_rate_z", "ref_rate_psi",
     "ref_accel_x", "ref_accel_y", "ref_accel_z", "ref_accel_psi",
     "error_x", "error_y", "error_z", "error_psi", "error_rate_x", "error_rate_y", "error_rate_z",
     "error_rate_psi", "error_integral_x", "error_integral_y", "error_integral_z", "error_integral_psi",
-    "payloads_held", "thrust_1", "thrust_2", "thrust_3", "thrust_4",
+    "payloads_held",
 )
-_INDEX = {name: i for i, name in enumerate(OBSERVATION_NAMES)}
+
+
+def observation_names(thrusters: int) -> tuple[str, ...]:
+    """The server's observation layout for a vehicle with `thrusters` thrusters: the 38 state
+    values, then `thrust_1` … `thrust_N` (42 values on the Kaxan, 46 on the BlueROV2 Heavy)."""
+    return STATE_NAMES + tuple(f"thrust_{i}" for i in range(1, thrusters + 1))
+
+
+#: The Kaxan's layout (four thrusters).
+OBSERVATION_NAMES = observation_names(4)
 
 
 def _view(start: int, length: int, doc: str) -> property:
@@ -57,17 +66,24 @@ def _view(start: int, length: int, doc: str) -> property:
 
 class Observation:
     """One control step as the server sends it: `values` (a list of floats in
-    `OBSERVATION_NAMES` order) and named views: `time`, `pose` (η = x y z φ θ ψ), `velocity` (ν),
-    `reference`, `reference_rate`, `reference_accel` (over x y z ψ), `error` (η̃, eq. (20a)),
-    `error_rate` (eq. (20b)), `error_integral` (∫η̃ dt, integrated with the plant),
-    `payloads_held`, `thrust` (what the thrusters gave over the previous step). `o["error_x"]`
-    reads one value by name. The pose, velocity and errors are the EKF's estimate when one runs."""
+    `observation_names(N)` order for the vehicle's N thrusters) and named views: `time`, `pose`
+    (η = x y z φ θ ψ), `velocity` (ν), `reference`, `reference_rate`, `reference_accel` (over
+    x y z ψ), `error` (η̃, eq. (20a)), `error_rate` (eq. (20b)), `error_integral` (∫η̃ dt,
+    integrated with the plant), `payloads_held`, `thrust` (N values: what the thrusters gave over
+    the previous step). `o["error_x"]` or `o["thrust_8"]` reads one value by name. The pose,
+    velocity and errors are the EKF's estimate when one runs."""
 
     __slots__ = ("values",)
+    #: The Kaxan's layout; `observation_names(N)` gives any vehicle's.
     names = OBSERVATION_NAMES
 
     def __init__(self, values: Sequence[float]):
         self.values = values
+
+    @property
+    def thrusters(self) -> int:
+        """N, the vehicle's thruster count."""
+        return len(self.values) - len(STATE_NAMES)
 
     pose = _view(1, 6, "η = [x y z φ θ ψ] (m, rad)")
     velocity = _view(7, 6, "ν = [u v w p q r] (m/s, rad/s)")
@@ -77,7 +93,11 @@ class Observation:
     error = _view(25, 4, "η̃ = η_t − η, eq. (20a)")
     error_rate = _view(29, 4, "η̃̇, eq. (20b)")
     error_integral = _view(33, 4, "∫η̃ dt")
-    thrust = _view(38, 4, "thrust per thruster over the previous step (N)")
+
+    @property
+    def thrust(self) -> Sequence[float]:
+        """Thrust per thruster over the previous step (N), one per thruster of the vehicle."""
+        return self.values[len(STATE_NAMES):]
 
     @property
     def time(self) -> float:
@@ -88,7 +108,7 @@ class Observation:
         return int(self.values[37])
 
     def __getitem__(self, key: Union[int, str]) -> float:
-        return self.values[_INDEX[key] if isinstance(key, str) else key]
+        return self.values[_index(key) if isinstance(key, str) else key]
 
     def __len__(self) -> int:
         return len(self.values)
@@ -97,9 +117,26 @@ class Observation:
         return f"Observation(time={self.time}, error={self.error})"
 
 
-def _check_layout(names: Sequence[str]) -> None:
-    if tuple(names) != OBSERVATION_NAMES:
+_STATE_INDEX = {name: i for i, name in enumerate(STATE_NAMES)}
+
+
+def _index(name: str) -> int:
+    """Where a named value sits: a state value, or `thrust_k` (1-based) after them."""
+    if name in _STATE_INDEX:
+        return _STATE_INDEX[name]
+    prefix, _, number = name.partition("_")
+    if prefix == "thrust" and number.isdigit() and int(number) >= 1:
+        return len(STATE_NAMES) + int(number) - 1
+    raise KeyError(name)
+
+
+def _check_layout(names: Sequence[str]) -> int:
+    """The thruster count of the layout the server announced in `Started.observation_names`;
+    an error if it is not the 38 state values then `thrust_1` … `thrust_N` (N ≥ 1)."""
+    thrusters = len(names) - len(STATE_NAMES)
+    if thrusters < 1 or tuple(names) != observation_names(thrusters):
         raise RovlabExternalError("the server's observations are laid out differently: upgrade the rovlab package")
+    return thrusters
 
 
 class RovlabExternalError(Exception):
@@ -319,9 +356,10 @@ def run_external(
     """Runs `scenario` on the server with `controller(observation) -> action` as its controller.
 
     `scenario`: a preset name (`"paper"`), a run request (`{"preset": "paper", "overrides": ...}`)
-    or a whole scenario; its controller is replaced by this one. `action`: `"force"` (τ_η,d =
-    [X Y Z N], inertial frame, through eqs. (21)-(22)), `"thrust"` (N per thruster) or `"voltage"`
-    (V per thruster). `name` (default: the callable's `name` attribute or `__name__`) labels the
+    or a whole scenario; its controller is replaced by this one (`{"preset": "paper", "vehicle":
+    "bluerov2_heavy"}` runs it on the Heavy: 46-value observations, 8 thrusts). `action`: `"force"`
+    (τ_η,d = [X Y Z N], inertial frame, through eqs. (21)-(22) and the vehicle's allocation),
+    `"thrust"` (N per thruster) or `"voltage"` (V per thruster). `name` (default: the callable's `name` attribute or `__name__`) labels the
     run in tables; `version` (default: its `version` attribute) is stored with it.
 
     Returns how the run ended (a refused action, NaN or a wrong length, ends it `failed` with the

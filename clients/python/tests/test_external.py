@@ -122,6 +122,50 @@ def test_a_python_pid_reproduces_the_built_in_pid_and_sits_beside_it_in_table_1(
         assert math.isclose(external.metrics[metric], b, rel_tol=1e-12), metric
 
 
+HEAVY_KP, HEAVY_KI, HEAVY_KD = [300.0, 300.0, 450.0, 30.0], [20.0, 20.0, 40.0, 3.0], [80.0, 80.0, 120.0, 5.0]
+
+
+def heavy_pid(o):
+    """Eq. (23) with the Heavy preset's PID gains (docs/MODEL.md), as the built-in one."""
+    assert len(o) == 46 and o.thrusters == 8 and len(o.thrust) == 8, len(o)
+    assert o["thrust_8"] == o.thrust[7]
+    return [HEAVY_KP[i] * o.error[i] + HEAVY_KI[i] * o.error_integral[i] + HEAVY_KD[i] * o.error_rate[i]
+            for i in range(4)]
+
+
+def test_a_python_pid_on_the_heavy_reproduces_its_built_in_pid(client, url):
+    """46-value observations (8 thrusters) on the BlueROV2 Heavy: the force goes through its QP
+    allocation and roll/pitch hold on the server, so the Python PID matches the built-in one."""
+    overrides = {"simulation": {"duration_s": 40.0}}  # through the pickup at 35 s
+    builtin = client.submit(preset="paper", vehicle="bluerov2_heavy", overrides=overrides)
+    request = {"preset": "paper", "vehicle": "bluerov2_heavy", "overrides": overrides}
+    external = rovlab.run_external(request, heavy_pid, url=url, name="PID (Python, Heavy)")
+    assert external.status == "done" and external.outcome == "completed", external
+    assert external.steps == 4001
+    assert len(external.scenario["vehicle"]["thrusters"]["layout"]) == 8
+    client.wait(builtin, timeout=300)
+    ours, theirs = client.trace(external.run_id), client.trace(builtin)
+    assert "thrust_8" in theirs.columns and "thrust_8" in ours.columns
+    common = [c for c in theirs.columns if c in ours.columns]
+    difference = np.abs(ours[common].to_numpy() - theirs[common].to_numpy()).max()
+    assert difference <= 1e-9, difference
+    table = comparison(client, [builtin, external.run_id])
+    for metric in ("rmse_x", "rmse_z", "rmse_phi", "rmse_theta", "rms_thrust_8"):
+        a, b = table["PID"][metric], table["PID (Python, Heavy)"][metric]
+        assert math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12), (metric, a, b)
+
+
+def test_the_layout_check_follows_the_thruster_count():
+    from rovlab.external import _check_layout, observation_names
+    assert _check_layout(observation_names(4)) == 4
+    assert _check_layout(observation_names(8)) == 8
+    assert len(observation_names(8)) == 46
+    for bad in (observation_names(0), observation_names(8)[:-2] + ("thrust_8", "thrust_7"),
+                ("time", "y", "x") + observation_names(4)[3:]):
+        with pytest.raises(rovlab.external.RovlabExternalError):
+            _check_layout(bad)
+
+
 def failed_with(client, run, words):
     assert run.status == "failed", run
     assert all(word in run.error for word in words), run.error

@@ -9,6 +9,7 @@
 use std::sync::Arc;
 
 use rovlab_sim::Scenario;
+use rovlab_sim::experiment::channels::ChannelSet;
 use rovlab_sim::experiment::trace::{Trace, derivation_sources, derive_channels};
 use rovlab_sim::parse_scenario;
 use tokio::sync::OwnedSemaphorePermit;
@@ -322,8 +323,14 @@ fn stored_sources(plan: &TracePlan, columns: &[usize]) -> Result<Vec<usize>, Ser
         .iter()
         .filter(|&&index| plan.is_derived(index))
         .map(|&index| &info.columns[index]);
+    // The run's own channel set: a vehicle's thrust is derived from its `input_k` (the Heavy) or
+    // `voltage_k` (the Kaxan), which the standard set alone cannot tell.
+    let set = plan.scenario.as_deref().map(ChannelSet::for_scenario);
     for name in asked_derived {
-        for source in derivation_sources(name) {
+        let sources = set
+            .as_ref()
+            .map_or_else(|| derivation_sources(name), |set| set.sources(name));
+        for source in sources {
             let index = info
                 .columns
                 .iter()
