@@ -197,3 +197,113 @@ fn malformed_vehicles_are_refused_with_the_field_named() {
         assert_eq!(e.field, field, "{patch}: {e}");
     }
 }
+
+/// With `dofs: all` the MPC and the adaptive MPC predict with the 12-state model and hold roll and
+/// pitch themselves: the Heavy stays level (φ, θ as close to 0 as under the PD hold), and the
+/// adaptive MPC's identification cuts the nominal model's tracking error.
+#[test]
+fn the_6dof_mpc_and_ampc_track_the_paper_trajectory_on_the_heavy_with_roll_and_pitch_held() {
+    let mpc = run(&heavy("mpc")).unwrap();
+    let ampc = run(&heavy("ampc")).unwrap();
+    for (name, result) in [("mpc", &mpc), ("ampc", &ampc)] {
+        assert_eq!(result.outcome, Outcome::Completed, "{name}");
+        let m = &result.metrics;
+        let get = |k: &str| m.get(k).unwrap_or_else(|| panic!("{name} {k}"));
+        assert!(
+            get("rmse_phi") < 0.02,
+            "{name} rmse_phi {}",
+            get("rmse_phi")
+        );
+        assert!(
+            get("rmse_theta") < 0.04,
+            "{name} rmse_theta {}",
+            get("rmse_theta")
+        );
+        assert!(
+            get("max_abs_roll") < 0.1,
+            "{name} max φ {}",
+            get("max_abs_roll")
+        );
+        assert!(
+            get("max_abs_pitch") < 0.2,
+            "{name} max θ {}",
+            get("max_abs_pitch")
+        );
+        assert!(
+            get("rmse_psi") < 0.02,
+            "{name} rmse_psi {}",
+            get("rmse_psi")
+        );
+        assert_eq!(get("mpc_updates"), 701.0, "{name}");
+    }
+    let (m, a) = (&mpc.metrics, &ampc.metrics);
+    for (dof, mpc_bound, ampc_bound) in [("x", 0.3, 0.15), ("y", 0.35, 0.15), ("z", 0.65, 0.3)] {
+        let key = format!("rmse_{dof}");
+        let (em, ea) = (m.get(&key).unwrap(), a.get(&key).unwrap());
+        assert!(em < mpc_bound, "mpc {key} {em}");
+        assert!(
+            ea < ampc_bound && ea < 0.6 * em,
+            "ampc {key} {ea} (mpc {em})"
+        );
+    }
+    assert!(a.get("identification_count").unwrap() >= 3.0);
+}
+
+/// The 6-DOF MPC's roll and pitch forces replace the PD hold: removing the hold changes nothing.
+#[test]
+fn the_6dof_mpc_needs_no_roll_pitch_hold() {
+    let with_hold = heavy("mpc");
+    let mut without = with_hold.clone();
+    without.control.roll_pitch_hold = None;
+    without.simulation.duration_s = 40.0;
+    let mut with_hold = with_hold;
+    with_hold.simulation.duration_s = 40.0;
+    let (a, b) = (run(&with_hold).unwrap(), run(&without).unwrap());
+    assert_eq!(a.trace.column("theta"), b.trace.column("theta"));
+    assert_eq!(a.metrics.get("rmse_z"), b.metrics.get("rmse_z"));
+    // The PID has no roll/pitch law of its own: it still needs the hold.
+    let mut pid = heavy("pid").to_value();
+    merge_patch(&mut pid, &json!({"control": {"roll_pitch_hold": null}}));
+    assert_eq!(
+        scenario_from_value(pid).unwrap_err().field,
+        "control.roll_pitch_hold"
+    );
+}
+
+#[test]
+fn settings_the_6dof_mpc_and_ampc_lack_are_refused_with_the_field_named() {
+    let cases = [
+        ("mpc", json!({"offset_free": {}}), "controller.offset_free"),
+        (
+            "mpc",
+            json!({"constraints": {"thrust_limits": true}}),
+            "controller.constraints",
+        ),
+        (
+            "mpc",
+            json!({"prediction_model": "authors_ss_rov"}),
+            "controller.prediction_model",
+        ),
+        (
+            "mpc",
+            json!({"roll_pitch": {"output_weights": [-1.0, 1.0, 1.0, 1.0]}}),
+            "controller.roll_pitch.output_weights[0]",
+        ),
+        (
+            "ampc",
+            json!({"change_detection": "rls"}),
+            "controller.change_detection",
+        ),
+        (
+            "ampc",
+            json!({"mpc": {"estimator": {"matlab_default": {}}}}),
+            "controller.mpc.estimator",
+        ),
+    ];
+    for (controller, patch, field) in cases {
+        let mut value = heavy(controller).to_value();
+        merge_patch(&mut value, &json!({ "controller": patch }));
+        let e = scenario_from_value(value).unwrap_err();
+        assert_eq!(e.field, field, "{controller} {patch}: {e}");
+    }
+}
