@@ -99,6 +99,7 @@ fn run_linear_plant(
             error_rate,
             trajectory: reference,
             applied_force_inertial: applied,
+            applied_body_force: nalgebra::Vector6::zeros(),
             plant_step: PLANT_STEP,
             stage: 0,
         };
@@ -118,6 +119,8 @@ fn mpc(settings: &MpcSettings, duration: f64) -> MpcController {
         duration,
         thrusters: &thrusters,
         stopwatch: rovlab_sim::stopwatch::Stopwatch::start(),
+        dofs: rovlab_sim::control::allocation::ControlledDofs::XyzYaw,
+        force_transform: rovlab_sim::control::ForceTransform::Transpose,
     };
     MpcController::new(settings, &context).unwrap()
 }

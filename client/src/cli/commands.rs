@@ -246,8 +246,9 @@ async fn follow_experiment(
 }
 
 /// The keys of an experiment request (`POST /v1/experiments`).
-const EXPERIMENT_KEYS: [&str; 10] = [
+const EXPERIMENT_KEYS: [&str; 11] = [
     "preset",
+    "vehicle",
     "trace",
     "variant",
     "controller",
@@ -311,6 +312,7 @@ fn experiment_request(text: &str, source: &str) -> anyhow::Result<pb::SubmitExpe
         preset: text_field("preset")?,
         variant: text_field("variant")?,
         controller: text_field("controller")?,
+        vehicle: text_field("vehicle")?,
         base_scenario_json: json_field("base"),
         runs_json: json_field("runs"),
         sweep_json: json_field("sweep"),
