@@ -141,10 +141,20 @@ pub fn encode_chunk(values: &[f64]) -> Vec<u8> {
     // The header byte, then the compressed frame written in place after it.
     let mut blob = vec![0u8; 1 + zstd::zstd_safe::compress_bound(shuffled.len())];
     blob[0] = order;
-    let written = zstd::bulk::compress_to_buffer(&shuffled, &mut blob[1..], ZSTD_LEVEL)
+    let written = COMPRESSOR
+        .with_borrow_mut(|compressor| compressor.compress_to_buffer(&shuffled, &mut blob[1..]))
         .expect("zstd compression into a buffer of the bound cannot fail");
     blob.truncate(1 + written);
     blob
+}
+
+thread_local! {
+    /// One zstd context per thread, reused for every chunk it encodes: creating a context for
+    /// each chunk cost as much as compressing it (`ZSTD_createCCtx`, 2% of the whole throughput
+    /// bench's CPU in `perf`). A reused context at the same level writes the same frame.
+    static COMPRESSOR: std::cell::RefCell<zstd::bulk::Compressor<'static>> = std::cell::RefCell::new(
+        zstd::bulk::Compressor::new(ZSTD_LEVEL).expect("a zstd context at a valid level"),
+    );
 }
 
 /// Decodes a blob written by [`encode_chunk`] holding `rows` samples.
@@ -328,6 +338,25 @@ mod tests {
                 3,
                 "shorter than the order"
             );
+        }
+    }
+
+    #[test]
+    fn a_reused_zstd_context_writes_the_frame_of_a_fresh_one() {
+        let smooth: Vec<f64> = (0..5000).map(|i| (i as f64 * 0.003).cos()).collect();
+        let rough: Vec<f64> = (0..3000)
+            .map(|i| ((i * 7919) % 1013) as f64 / 7.0)
+            .collect();
+        for values in [&smooth, &rough, &smooth] {
+            let blob = encode_chunk(values);
+            let order = blob[0];
+            let fresh =
+                zstd::bulk::compress(&shuffled_residuals(values, order), ZSTD_LEVEL).unwrap();
+            assert_eq!(&blob[1..], &fresh[..]);
+            assert!(same_bits(
+                &decode_chunk(&blob, values.len()).unwrap(),
+                values
+            ));
         }
     }
 

@@ -1,8 +1,8 @@
-//! The worker pool: claims runs from the queue and simulates them on blocking threads.
+//! The worker pool: claims runs from the queue and simulates them on threads of their own.
 //!
-//! Each worker is an async task that claims a run, hands the simulation to `spawn_blocking` (CPU
-//! work never runs on the async runtime), and meanwhile renews the lease. The simulation's stop
-//! closure (called by the core every ~100 plant steps) publishes progress and checks the run's
+//! Each worker is an async task that claims a run, hands the simulation to a thread at a lowered
+//! priority (CPU work never runs on the async runtime), and meanwhile renews the lease. The
+//! simulation's stop closure (called by the core every ~100 plant steps) publishes progress and checks the run's
 //! [`RunControl`]: cancellation, the per-run wall-time limit, a lost lease, or shutdown.
 //!
 //! A worker sees the rest of the server only through a [`WorkerContext`]: the store, the event
@@ -12,7 +12,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use tokio::sync::{Notify, watch};
-use tokio::task::JoinError;
 use tracing::{Instrument, info, info_span, warn};
 
 use rovlab_sim::experiment::channels::ChannelSet;
@@ -271,12 +270,16 @@ fn running_event(claim: &Claim, progress: f64) -> RunEvent {
     }
 }
 
-/// Starts the simulation of `claim` on a blocking thread, at a lowered priority.
+/// How a simulation thread ended: its output, or the message of the panic that ended it.
+type Joined = Result<Simulated, String>;
+
+/// Starts the simulation of `claim` on a thread of its own ([`on_own_thread`]), at a lowered
+/// priority.
 fn spawn_simulation(
     context: &WorkerContext,
     claim: &Claim,
     control: Arc<RunControl>,
-) -> tokio::task::JoinHandle<Simulated> {
+) -> impl Future<Output = Joined> + use<> {
     let scenario_json = claim.scenario_json.clone();
     let events = context.events.clone();
     let run_id = claim.run_id.clone();
@@ -284,7 +287,7 @@ fn spawn_simulation(
     let duration_s = claim.duration_s;
     let trace = claim.trace;
     let span = tracing::Span::current();
-    tokio::task::spawn_blocking(move || {
+    on_own_thread(move || {
         let _span = span.enter();
         lower_thread_priority();
         simulate(
@@ -296,6 +299,47 @@ fn spawn_simulation(
             Encoding { duration_s, trace },
         )
     })
+}
+
+/// Runs `work` on a new thread; its output, or the message of the panic that ended it.
+///
+/// Not on tokio's blocking pool: a pool thread keeps the nice value a simulation gives it (an
+/// unprivileged thread cannot raise its priority again), so a submission resolved later on that
+/// thread would wait behind the simulations. A thread per run costs some 30 µs against ~10 ms of
+/// simulating. Should no thread be available, the work runs on the pool after all.
+fn on_own_thread<T: Send + 'static>(
+    work: impl FnOnce() -> T + Send + 'static,
+) -> impl Future<Output = Result<T, String>> {
+    let (sender, receiver) = tokio::sync::oneshot::channel();
+    // The thread takes the work out of the slot; should it not start, the pool does.
+    let slot = Arc::new(std::sync::Mutex::new(Some((work, sender))));
+    let on_thread = slot.clone();
+    let spawned = std::thread::Builder::new()
+        .name("rovlab-simulation".into())
+        .spawn(move || run_caught(&on_thread));
+    async move {
+        if let Err(error) = spawned {
+            warn!(%error, "no simulation thread could be started; simulating on the blocking pool");
+            let _ = tokio::task::spawn_blocking(move || run_caught(&slot)).await;
+        }
+        receiver
+            .await
+            .unwrap_or_else(|_| Err("the simulation thread ended without a result".into()))
+    }
+}
+
+/// The slot [`on_own_thread`] hands its thread: the work and where its outcome goes.
+type WorkSlot<F, T> =
+    std::sync::Mutex<Option<(F, tokio::sync::oneshot::Sender<Result<T, String>>)>>;
+
+/// Runs the work held in `slot` (once), sending its output or its panic's message.
+fn run_caught<T, F: FnOnce() -> T>(slot: &WorkSlot<F, T>) {
+    let taken = slot.lock().map(|mut slot| slot.take()).ok().flatten();
+    if let Some((work, sender)) = taken {
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(work))
+            .map_err(|payload| panic_message(payload.as_ref()));
+        let _ = sender.send(outcome);
+    }
 }
 
 /// What the stored result needs beside the simulation's output.
@@ -395,9 +439,9 @@ async fn renew_until_done(
     context: &WorkerContext,
     claim: &Claim,
     control: &RunControl,
-    simulation: tokio::task::JoinHandle<Simulated>,
+    simulation: impl Future<Output = Joined>,
     lease_until: &mut Instant,
-) -> Result<Simulated, JoinError> {
+) -> Joined {
     let mut simulation = std::pin::pin!(simulation);
     let lease = context.lease;
     let mut renew = tokio::time::interval(lease / 3);
@@ -447,7 +491,7 @@ async fn renew_once(
 
 /// Decides what becomes of a simulation's result, given how its thread ended and why (if at all)
 /// it was asked to stop.
-fn settle(joined: Result<Simulated, JoinError>, control: &RunControl) -> Settled {
+fn settle(joined: Joined, control: &RunControl) -> Settled {
     match joined {
         Ok(Simulated {
             encoded: Some(mut finished),
@@ -469,22 +513,19 @@ fn settle(joined: Result<Simulated, JoinError>, control: &RunControl) -> Settled
         Ok(Simulated {
             result, wall_time, ..
         }) => Settled::Store(failed(result.err().unwrap_or_default(), wall_time)),
-        Err(join_error) => Settled::Store(failed(
-            format!("the simulation panicked: {}", panic_message(join_error)),
+        Err(panic) => Settled::Store(failed(
+            format!("the simulation panicked: {panic}"),
             Duration::ZERO,
         )),
     }
 }
 
-fn panic_message(join_error: JoinError) -> String {
-    match join_error.try_into_panic() {
-        Ok(payload) => payload
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| payload.downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "unknown panic".into()),
-        Err(error) => error.to_string(),
-    }
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
 }
 
 /// Stores an ended run's result, retrying with backoff while the store refuses it (a full disk)
@@ -696,4 +737,38 @@ fn decimated(data: &[Vec<f64>], stride: u32) -> Option<Vec<Vec<f64>>> {
             .map(|values| values.iter().step_by(stride).copied().collect())
             .collect(),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn work_on_its_own_thread_returns_its_output_or_its_panic() {
+        assert_eq!(on_own_thread(|| 6 * 7).await, Ok(42));
+        let panicked = on_own_thread(|| -> u32 { panic!("the model blew up") }).await;
+        assert_eq!(panicked, Err("the model blew up".to_string()));
+    }
+
+    /// A simulation lowers its thread's priority for good; the blocking pool, where submissions
+    /// are resolved, must not inherit that.
+    #[cfg(target_os = "linux")]
+    #[tokio::test]
+    async fn a_lowered_simulation_leaves_the_blocking_pool_at_normal_priority() {
+        let priority = || {
+            // SAFETY: a plain system call about the calling thread.
+            unsafe { libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t) }
+        };
+        let normal = tokio::task::spawn_blocking(priority).await.unwrap();
+        let lowered = on_own_thread(move || {
+            lower_thread_priority();
+            priority()
+        })
+        .await
+        .unwrap();
+        assert_eq!(lowered, normal.max(SIMULATION_NICE));
+        for _ in 0..4 {
+            assert_eq!(tokio::task::spawn_blocking(priority).await.unwrap(), normal);
+        }
+    }
 }
