@@ -93,9 +93,16 @@ pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::
             Ok(Some(claim)) => {
                 let span = info_span!("run", run_id = %claim.run_id, attempt = claim.attempt, worker = index);
                 let started = Instant::now();
+                let executed = Notify::new();
                 let (store, prefetched) = tokio::join!(
-                    execute(&context, Arc::new(claim), started).instrument(span),
-                    prefetch(&context, &phase),
+                    async {
+                        let store = execute(&context, Arc::new(claim), started)
+                            .instrument(span)
+                            .await;
+                        executed.notify_one();
+                        store
+                    },
+                    prefetch(&context, &phase, &executed),
                 );
                 next = prefetched;
                 wait_stored(storing.take()).await;
@@ -141,20 +148,37 @@ async fn timed_claim(context: &WorkerContext, keep_queued: usize) -> DbResult<Op
 
 /// Takes the next run while this one simulates, so the claim's transaction is off the critical
 /// path; only while more runs are queued than there are workers, so the last ones go to idle
-/// workers rather than wait behind a busy one.
-async fn prefetch(context: &WorkerContext, phase: &watch::Receiver<Phase>) -> Option<Prefetched> {
+/// workers rather than wait behind a busy one. The claim is renewed until `executed` is notified
+/// (the current run's simulation has ended): a simulation longer than the lease must not let a
+/// run taken ahead lapse, be reaped and spend an attempt it never ran.
+async fn prefetch(
+    context: &WorkerContext,
+    phase: &watch::Receiver<Phase>,
+    executed: &Notify,
+) -> Option<Prefetched> {
     if *phase.borrow() != Phase::Running {
         return None;
     }
-    match timed_claim(context, context.workers).await {
-        Ok(Some(claim)) => Some(Prefetched {
+    let mut held = match timed_claim(context, context.workers).await {
+        Ok(Some(claim)) => Prefetched {
             claim,
             at: Instant::now(),
-        }),
-        Ok(None) => None,
+        },
+        Ok(None) => return None,
         Err(error) => {
             warn_fault(&CLAIM_LOG, context.store.health(), "claiming a run", &error);
-            None
+            return None;
+        }
+    };
+    loop {
+        tokio::select! {
+            _ = executed.notified() => return Some(held),
+            _ = tokio::time::sleep_until((held.at + context.lease / 3).into()) => {
+                held = Prefetched {
+                    claim: still_held(context, held).await?,
+                    at: Instant::now(),
+                };
+            }
         }
     }
 }

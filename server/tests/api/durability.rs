@@ -215,3 +215,28 @@ async fn graceful_shutdown_hands_unfinished_runs_back_to_the_queue() {
     assert_eq!(app.wait_until_ended(&queued).await["status"], "done");
     app.stop().await;
 }
+
+#[tokio::test]
+async fn a_run_taken_ahead_keeps_its_lease_while_the_run_before_it_simulates() {
+    // Each run simulates for longer than the lease, and the worker takes the next run ahead while
+    // one simulates: unless that claim is renewed too, it lapses, is reaped and spends attempts
+    // it never ran (the run ends failed after max_attempts, or done with attempts > 1).
+    let app = spawn_app_with(|config| {
+        config.workers = 1;
+        config.lease_seconds = 0.3;
+        config.reap_interval_seconds = 0.05;
+    })
+    .await;
+    // Five: the worker takes a run ahead only while more than one is queued, so the second run
+    // starts with three queued behind it and the third is taken ahead.
+    let mut ids = Vec::new();
+    for _ in 0..5 {
+        ids.push(app.submit(&slow_run()).await);
+    }
+    for id in &ids {
+        let run = app.wait_until_ended(id).await;
+        assert_eq!(run["status"], "done", "{run}");
+        assert_eq!(run["attempts"], 1, "claimed once, never reaped: {run}");
+    }
+    app.stop().await;
+}
