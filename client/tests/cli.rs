@@ -65,6 +65,19 @@ fn spawn_server() -> TestServer {
 fn spawn_server_with(extra: &[&str]) -> TestServer {
     let directory = tempfile::tempdir().expect("a temporary directory");
     let address = free_address();
+    let url = format!("http://{address}");
+    spawn_server_in(directory, address, url, extra, &[])
+}
+
+/// The server on `address` in `directory`, ready once `rovlab [client_arguments] runs` at `url`
+/// succeeds.
+fn spawn_server_in(
+    directory: tempfile::TempDir,
+    address: SocketAddr,
+    url: String,
+    extra: &[&str],
+    client_arguments: &[&str],
+) -> TestServer {
     let mut command = Command::new(server_binary());
     for (name, _) in std::env::vars_os() {
         if name.to_string_lossy().starts_with("ROVLAB_") {
@@ -84,17 +97,19 @@ fn spawn_server_with(extra: &[&str]) -> TestServer {
         .spawn()
         .expect("rovlab-server starts");
     let mut server = TestServer {
-        url: format!("http://{address}"),
+        url,
         child,
         _directory: directory,
     };
+    let mut ready = client_arguments.to_vec();
+    ready.extend(["runs", "--limit", "1"]);
     let started = Instant::now();
     loop {
         if let Ok(Some(status)) = server.child.try_wait() {
             panic!("rovlab-server exited at start-up with {status}");
         }
         if TcpStream::connect_timeout(&address, Duration::from_millis(200)).is_ok()
-            && rovlab(&server, &["runs", "--limit", "1"]).status.success()
+            && rovlab(&server, &ready).status.success()
         {
             return server;
         }
@@ -545,6 +560,94 @@ fn https_against_a_plaintext_server_fails_saying_tls_and_sends_nothing_in_the_cl
     let message = failed_with_one_line(rovlab_at(&https, &["runs"]));
     assert!(message.contains("TLS"), "{message}");
     assert!(message.contains("http://"), "{message}");
+}
+
+/// A self-signed certificate for `localhost` (the test's root of trust) and its key, as PEM files
+/// in `directory`.
+fn tls_certificate(directory: &Path) -> (PathBuf, PathBuf) {
+    let generated =
+        rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).expect("a certificate");
+    let cert = directory.join("ca.pem");
+    let key = directory.join("key.pem");
+    std::fs::write(&cert, generated.cert.pem()).unwrap();
+    std::fs::write(&key, generated.signing_key.serialize_pem()).unwrap();
+    (cert, key)
+}
+
+#[test]
+fn over_https_the_cli_trusts_its_ca_cert_for_grpc_and_rest() {
+    let certificates = tempfile::tempdir().unwrap();
+    let (cert, key) = tls_certificate(certificates.path());
+    let cert = cert.to_str().unwrap();
+    let address = free_address();
+    let url = format!("https://localhost:{}", address.port());
+    let tls = [
+        "--tls-cert",
+        cert,
+        "--tls-key",
+        key.to_str().unwrap(),
+        "--api-tokens",
+        TOKEN,
+    ];
+    let trusted = ["--ca-cert", cert, "--token", TOKEN];
+    let server = spawn_server_in(tempfile::tempdir().unwrap(), address, url, &tls, &trusted);
+    let with = |arguments: &[&str]| {
+        let mut all = trusted.to_vec();
+        all.extend(arguments);
+        rovlab(&server, &all)
+    };
+
+    // gRPC: a submission with the token, followed to the end over the WatchRun stream.
+    let watched = succeeded(with(&[
+        "submit",
+        "--preset",
+        "paper",
+        "--controller",
+        "pid",
+        "--watch",
+    ]));
+    let id = watched
+        .lines()
+        .next()
+        .expect("the run id")
+        .trim()
+        .to_owned();
+    assert!(id.starts_with("run"), "{watched}");
+    // The CA from the environment instead of the flag.
+    let shown = Command::new(env!("CARGO_BIN_EXE_rovlab"))
+        .env("ROVLAB_SERVER", &server.url)
+        .env("ROVLAB_CA_CERT", cert)
+        .args(["show", &id])
+        .stdin(Stdio::null())
+        .output()
+        .expect("rovlab runs");
+    let shown = succeeded(shown);
+    assert!(shown.contains("done (completed)"), "{shown}");
+
+    // REST: the server renders the figure (GET /v1/runs/{id}/figures/...) over the same TLS.
+    let file = certificates.path().join("displacement.svg");
+    succeeded(with(&[
+        "plot",
+        &id,
+        "--figure",
+        "displacement",
+        "-o",
+        file.to_str().unwrap(),
+    ]));
+    assert!(std::fs::read_to_string(&file).unwrap().contains("<svg"));
+
+    // Without the CA the server's certificate is refused, in one line pointing at --ca-cert.
+    let untrusted = failed_with_one_line(rovlab(&server, &["runs"]));
+    assert!(untrusted.contains("TLS"), "{untrusted}");
+    assert!(untrusted.contains("--ca-cert"), "{untrusted}");
+    // A CA file that holds no certificate is refused naming the problem.
+    let junk = certificates.path().join("junk.pem");
+    std::fs::write(&junk, "not a certificate").unwrap();
+    let refused = failed_with_one_line(rovlab(
+        &server,
+        &["--ca-cert", junk.to_str().unwrap(), "runs"],
+    ));
+    assert!(refused.contains("certificate"), "{refused}");
 }
 
 #[test]
