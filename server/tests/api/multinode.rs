@@ -1,10 +1,15 @@
-//! Two API replicas and three worker processes (each its own OS process, over loopback TCP) on
-//! one PostgreSQL store: 300 runs submitted alternately to both replicas; one worker killed with
-//! SIGKILL mid-batch, another stopped with SIGTERM; every run done exactly once, at least two
-//! workers ran runs, a run watched over SSE on the replica that did not receive it is seen to the
-//! end, and a worker started afterwards picks up new work. PostgreSQL only (SQLite is one host).
+//! Two API replicas and three worker processes (each its own OS process) on one PostgreSQL
+//! store: 300 runs submitted alternately to both replicas; one worker killed with SIGKILL
+//! mid-batch, another stopped with SIGTERM; every run done exactly once, at least two workers ran
+//! runs, a run watched over SSE on the replica that did not receive it is seen to the end, and a
+//! worker started afterwards picks up new work. PostgreSQL only (SQLite is one host).
+//!
+//! Each worker runs in a network namespace of its own and reaches PostgreSQL over TCP through a
+//! veth pair on the bridge `scripts/with-postgres` makes as root; without one (not root, no
+//! iproute2, a database elsewhere) the workers use loopback, and the test says so on stderr.
 
 use std::collections::HashSet;
+use std::io::Write;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -32,6 +37,131 @@ impl Drop for Node {
     }
 }
 
+/// A network namespace with a veth pair into with-postgres's bridge; deleted when dropped (the
+/// veth pair goes with it), also when the test fails.
+struct Namespace {
+    name: String,
+}
+
+impl Drop for Namespace {
+    fn drop(&mut self) {
+        let _ = ip(&["netns", "delete", &self.name]);
+    }
+}
+
+/// Runs `ip ARGS`, an error with its stderr if it fails.
+fn ip(arguments: &[&str]) -> Result<(), String> {
+    let output = Command::new("ip")
+        .args(arguments)
+        .output()
+        .map_err(|error| format!("ip {}: {error}", arguments.join(" ")))?;
+    if output.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "ip {}: {}",
+            arguments.join(" "),
+            String::from_utf8_lossy(&output.stderr).trim()
+        ))
+    }
+}
+
+/// Where the worker processes run.
+enum Placement {
+    /// Each in its own namespace, `subnet.(10 + i)/24` on the bridge, PostgreSQL at `subnet.1`.
+    Namespaces {
+        bridge: String,
+        subnet: String,
+        database: String,
+    },
+    Loopback,
+}
+
+impl Placement {
+    /// Namespaces when with-postgres made a bridge and `ip netns` works here, else loopback;
+    /// either way one line on stderr (past the test harness's capture) says which and why.
+    fn choose(database: &str) -> Placement {
+        let placement = Self::namespaces(database);
+        let line = match &placement {
+            Ok(Placement::Namespaces { bridge, subnet, .. }) => format!(
+                "multinode: each worker in its own network namespace, PostgreSQL at {subnet}.1 \
+                 over a veth pair on bridge {bridge}\n"
+            ),
+            Ok(Placement::Loopback) => unreachable!(),
+            Err(reason) => {
+                format!("multinode: FALLING BACK to loopback for the workers: {reason}\n")
+            }
+        };
+        let _ = std::io::stderr().write_all(line.as_bytes());
+        placement.unwrap_or(Placement::Loopback)
+    }
+
+    fn namespaces(database: &str) -> Result<Placement, String> {
+        let (Ok(bridge), Ok(address)) = (
+            std::env::var("ROVLAB_TEST_PG_BRIDGE"),
+            std::env::var("ROVLAB_TEST_PG_BRIDGE_ADDRESS"),
+        ) else {
+            return Err(
+                "no ROVLAB_TEST_PG_BRIDGE (scripts/with-postgres makes one as root \
+                        with iproute2)"
+                    .into(),
+            );
+        };
+        let host = address.split('/').next().unwrap_or_default();
+        let subnet = host
+            .rsplit_once('.')
+            .map(|(subnet, _)| subnet.to_owned())
+            .ok_or(format!(
+                "ROVLAB_TEST_PG_BRIDGE_ADDRESS {address:?} is not IPv4"
+            ))?;
+        if !database.contains("@127.0.0.1:") {
+            return Err(format!("the test database {database} is not on 127.0.0.1"));
+        }
+        let probe = format!("{bridge}-{}-probe", std::process::id());
+        ip(&["netns", "add", &probe])?;
+        drop(Namespace { name: probe });
+        Ok(Placement::Namespaces {
+            database: database.replace("@127.0.0.1:", &format!("@{host}:")),
+            bridge,
+            subnet,
+        })
+    }
+
+    /// The namespace of worker `index` with its veth pair up and addressed.
+    fn namespace(&self, index: usize) -> Option<Namespace> {
+        let Placement::Namespaces { bridge, subnet, .. } = self else {
+            return None;
+        };
+        let pid = std::process::id();
+        let namespace = Namespace {
+            name: format!("{bridge}-{pid}-{index}"),
+        };
+        let host_end = format!("rv{pid}h{index}");
+        let name = namespace.name.as_str();
+        let address = format!("{subnet}.{}/24", 10 + index);
+        ip(&["netns", "add", name]).expect("a network namespace");
+        for command in [
+            &[
+                "link", "add", &host_end, "type", "veth", "peer", "name", "eth0", "netns", name,
+            ][..],
+            &["link", "set", &host_end, "master", bridge, "up"],
+            &["-n", name, "addr", "add", &address, "dev", "eth0"],
+            &["-n", name, "link", "set", "eth0", "up"],
+            &["-n", name, "link", "set", "lo", "up"],
+        ] {
+            ip(command).expect("the namespace's veth pair");
+        }
+        Some(namespace)
+    }
+}
+
+/// A worker process and the namespace it runs in (dropped after the process: fields drop in
+/// order).
+struct Worker {
+    node: Node,
+    _namespace: Option<Namespace>,
+}
+
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
@@ -52,8 +182,18 @@ fn api_node(database: &str, port: u16) -> Node {
     Node(child)
 }
 
-fn worker_node(database: &str, name: &str) -> Node {
-    let child = Command::new(SERVER)
+/// Worker `index` named `name`, in its namespace when `placement` has them.
+fn worker_node(placement: &Placement, database: &str, name: &str, index: usize) -> Worker {
+    let namespace = placement.namespace(index);
+    let (mut command, database) = match (&namespace, placement) {
+        (Some(namespace), Placement::Namespaces { database, .. }) => {
+            let mut command = Command::new("ip");
+            command.args(["netns", "exec", &namespace.name, SERVER]);
+            (command, database.as_str())
+        }
+        _ => (Command::new(SERVER), database),
+    };
+    let child = command
         .args(NODE_FLAGS)
         .args([
             "worker",
@@ -68,7 +208,10 @@ fn worker_node(database: &str, name: &str) -> Node {
         .stdout(Stdio::null())
         .spawn()
         .expect("a worker starts");
-    Node(child)
+    Worker {
+        node: Node(child),
+        _namespace: namespace,
+    }
 }
 
 async fn wait_ready(http: &reqwest::Client, base: &str) {
@@ -111,6 +254,40 @@ async fn wait_done(pool: &sqlx::PgPool, total: i64, timeout: Duration) {
     }
 }
 
+/// With namespaces: waits until the workers of `indices` hold connections to PostgreSQL from
+/// their namespaces' addresses (they reach it through their veth pairs, not loopback).
+async fn wait_connected_from_namespaces(
+    pool: &sqlx::PgPool,
+    placement: &Placement,
+    indices: std::ops::Range<usize>,
+) {
+    let Placement::Namespaces { subnet, .. } = placement else {
+        return;
+    };
+    let addresses: Vec<String> = indices
+        .clone()
+        .map(|index| format!("'{subnet}.{}'", 10 + index))
+        .collect();
+    let sql = format!(
+        "SELECT COUNT(DISTINCT client_addr) FROM pg_stat_activity \
+         WHERE client_addr IN ({})",
+        addresses.join(", ")
+    );
+    let deadline = Instant::now() + Duration::from_secs(90);
+    loop {
+        let connected = count(pool, &sql).await;
+        if connected == indices.len() as i64 {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{connected} of the workers {indices:?} reached PostgreSQL from {}",
+            addresses.join(", ")
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn two_replicas_and_three_workers_run_300_runs_exactly_once_through_kills() {
     if test_postgres().is_none() {
@@ -137,10 +314,13 @@ async fn two_replicas_and_three_workers_run_300_runs_exactly_once_through_kills(
     for base in &bases {
         wait_ready(&http, base).await;
     }
-    let mut workers: Vec<Option<Node>> = ["w1", "w2", "w3"]
+    let placement = Placement::choose(&url);
+    let mut workers: Vec<Option<Worker>> = ["w1", "w2", "w3"]
         .iter()
-        .map(|name| Some(worker_node(&url, name)))
+        .enumerate()
+        .map(|(index, name)| Some(worker_node(&placement, &url, name, index)))
         .collect();
+    wait_connected_from_namespaces(&pool, &placement, 0..3).await;
 
     // 300 runs, alternately to replica 0 and 1; run 151 (to replica 0) is watched on replica 1.
     let mut ids = Vec::new();
@@ -176,13 +356,13 @@ async fn two_replicas_and_three_workers_run_300_runs_exactly_once_through_kills(
     // Mid-batch: w1 dies (SIGKILL), then w2 is asked to stop (SIGTERM) and drains.
     wait_done(&pool, 60, Duration::from_secs(120)).await;
     let mut killed = workers[0].take().unwrap();
-    killed.0.kill().unwrap();
-    killed.0.wait().unwrap();
+    killed.node.0.kill().unwrap();
+    killed.node.0.wait().unwrap();
     wait_done(&pool, 150, Duration::from_secs(120)).await;
     let mut stopped = workers[1].take().unwrap();
     // SAFETY: a plain signal to a child process this test started.
-    unsafe { libc::kill(stopped.0.id() as i32, libc::SIGTERM) };
-    let status = stopped.0.wait().unwrap();
+    unsafe { libc::kill(stopped.node.0.id() as i32, libc::SIGTERM) };
+    let status = stopped.node.0.wait().unwrap();
     assert!(
         status.success(),
         "a SIGTERM'd worker drains and exits 0: {status}"
@@ -228,9 +408,10 @@ async fn two_replicas_and_three_workers_run_300_runs_exactly_once_through_kills(
 
     // With w3 stopped too, a worker started afterwards takes the new work.
     let mut third = workers[2].take().unwrap();
-    unsafe { libc::kill(third.0.id() as i32, libc::SIGTERM) };
-    assert!(third.0.wait().unwrap().success());
-    let _late = worker_node(&url, "w4");
+    unsafe { libc::kill(third.node.0.id() as i32, libc::SIGTERM) };
+    assert!(third.node.0.wait().unwrap().success());
+    let _late = worker_node(&placement, &url, "w4", 3);
+    wait_connected_from_namespaces(&pool, &placement, 3..4).await;
     for index in 0..6 {
         let response = http
             .post(format!("{}/v1/runs", bases[index % 2]))
