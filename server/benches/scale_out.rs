@@ -4,7 +4,11 @@
 //! threads contending. Needs a PostgreSQL server: run under `scripts/with-postgres`, which sets
 //! ROVLAB_TEST_DATABASE (its maintenance database; the bench creates its own databases there).
 //!
-//!     scripts/with-postgres cargo bench -p rovlab-server --bench scale_out
+//!     WITH_POSTGRES_DURABLE=1 scripts/with-postgres cargo bench -p rovlab-server --bench scale_out
+//!
+//! (`WITH_POSTGRES_DURABLE=1`: PostgreSQL's durable defaults, not the test suite's `fsync=off`.)
+//! It prints the build profile, the load average and PostgreSQL's durability settings first, so
+//! a figure always says what it was measured on.
 //!
 //! Figures are in docs/DEPLOY.md. On a 2-core machine, more worker processes than cores cannot
 //! add throughput: the simulations share the two cores with PostgreSQL and the API.
@@ -177,12 +181,43 @@ async fn claim_latency(database: &Path) -> (f64, f64) {
     (at(0.5), at(0.99))
 }
 
+/// The build profile, cores, load average and the PostgreSQL settings the figures depend on.
+async fn describe_conditions(server: &str) {
+    let profile = if cfg!(debug_assertions) {
+        "dev"
+    } else {
+        "release"
+    };
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let load: Vec<&str> = load.split_whitespace().take(3).collect();
+    println!(
+        "scale_out: {profile} profile, {cores} cores, load average {}",
+        load.join(" ")
+    );
+    let admin = sqlx::PgPool::connect(server).await.unwrap();
+    let settings: (String, String, String) = sqlx::query_as(
+        "SELECT current_setting('server_version'), current_setting('fsync'), \
+         current_setting('synchronous_commit')",
+    )
+    .fetch_one(&admin)
+    .await
+    .unwrap();
+    admin.close().await;
+    println!(
+        "scale_out: PostgreSQL {} (fsync {}, synchronous_commit {}); SQLite in WAL mode, \
+         synchronous NORMAL",
+        settings.0, settings.1, settings.2
+    );
+}
+
 #[tokio::main]
 async fn main() {
     let Ok(server) = std::env::var("ROVLAB_TEST_DATABASE") else {
         eprintln!("scale_out: set ROVLAB_TEST_DATABASE (run under scripts/with-postgres)");
         return;
     };
+    describe_conditions(&server).await;
     let http = reqwest::Client::new();
     let common = ["--lease-seconds", "10", "--max-queue", "100000"];
     for workers in [1usize, 2, 4] {
