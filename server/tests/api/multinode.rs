@@ -246,10 +246,17 @@ async fn wait_done(pool: &sqlx::PgPool, total: i64, timeout: Duration) {
         if done >= total {
             return;
         }
-        assert!(
-            Instant::now() < deadline,
-            "{done} of {total} runs done in {timeout:?}"
-        );
+        if Instant::now() >= deadline {
+            let others: Vec<(String, i64, Option<String>)> = sqlx::query_as(
+                "SELECT status, COUNT(*), MIN(error) FROM runs WHERE status <> 'done' GROUP BY status",
+            )
+            .fetch_all(pool)
+            .await
+            .unwrap();
+            panic!(
+                "{done} of {total} runs done in {timeout:?}; the others (status, count, an error): {others:?}"
+            );
+        }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
