@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use sqlx::sqlite::{
     SqliteAutoVacuum, SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions,
-    SqliteRow, SqliteSynchronous,
+    SqliteSynchronous,
 };
 use sqlx::{QueryBuilder, Row, Sqlite};
 
@@ -29,11 +29,13 @@ mod postgres;
 mod postgres_edits;
 mod postgres_queue;
 mod probe;
+mod rows;
 pub use backend::{Location, Store};
 pub use edits::{DeletedRun, Patch};
 pub use maintenance::{JOURNAL_SIZE_LIMIT_BYTES, Maintenance, WAL_RESTART_BYTES, wal_path};
 pub use postgres::PgStore;
 pub use postgres_queue::QUEUED_CHANNEL;
+use rows::{experiment_from_row, list_runs_query, metric_from_row, run_from_row, whole_scenario};
 
 pub type DbResult<T> = Result<T, sqlx::Error>;
 
@@ -95,60 +97,6 @@ const RUN_SUMMARY_COLUMNS: &str = "seq, id, experiment_id, position, label, name
 /// A run's scenario, with the patch and its batch's base when it is stored as one.
 const RUN_SCENARIO_COLUMNS: &str = "scenario_patch_json, \
      (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json";
-
-/// The whole scenario JSON of a run row read with [`RUN_SCENARIO_COLUMNS`].
-fn whole_scenario(row: &SqliteRow, stored: String) -> DbResult<String> {
-    let patch: Option<String> = row.try_get("scenario_patch_json")?;
-    let base: Option<String> = row.try_get("base_scenario_json")?;
-    match (patch, base) {
-        (Some(patch), Some(base)) => crate::scenario_patch::rebuild(&base, &patch)
-            .map_err(|error| decode_error("scenario_patch_json", &error)),
-        (Some(_), None) => Err(decode_error(
-            "base_scenario_json",
-            "missing for a run stored as a patch",
-        )),
-        (None, _) => Ok(stored),
-    }
-}
-
-fn run_from_row(row: &SqliteRow) -> DbResult<RunRecord> {
-    let status: String = row.try_get("status")?;
-    let outcome: Option<String> = row.try_get("outcome")?;
-    let tags: String = row.try_get("tags_json")?;
-    Ok(RunRecord {
-        seq: row.try_get("seq")?,
-        id: row.try_get("id")?,
-        experiment_id: row.try_get("experiment_id")?,
-        position: row.try_get("position")?,
-        label: row.try_get("label")?,
-        name: row.try_get("name")?,
-        tags: serde_json::from_str(&tags).unwrap_or_default(),
-        controller: row.try_get("controller")?,
-        scenario_json: row.try_get("scenario_json")?,
-        scenario_hash: row.try_get("scenario_hash")?,
-        code_version: row.try_get("code_version")?,
-        duration_s: row.try_get("duration_s")?,
-        status: status
-            .parse()
-            .map_err(|_| decode_error("status", &status))?,
-        outcome: outcome
-            .as_deref()
-            .map(str::parse)
-            .transpose()
-            .map_err(|_| decode_error("outcome", "?"))?,
-        outcome_time_s: row.try_get("outcome_time_s")?,
-        attempts: row.try_get("attempts")?,
-        progress: row.try_get("progress")?,
-        error: row.try_get("error")?,
-        wall_time_s: row.try_get("wall_time_s")?,
-        created_ms: row.try_get("created_ms")?,
-        started_ms: row.try_get("started_ms")?,
-        finished_ms: row.try_get("finished_ms")?,
-        worker: row.try_get("worker")?,
-        attempt_workers: Vec::new(),
-        trace: trace_retention(row.try_get("keep_trace")?, row.try_get("trace_decimate")?),
-    })
-}
 
 /// The retention stored as `keep_trace` (false: none) and `trace_decimate` (1: full).
 pub(crate) fn trace_retention(keep_trace: bool, decimate: i64) -> TraceRetention {
@@ -649,16 +597,7 @@ impl SqliteStore {
         .bind(run_id)
         .fetch_all(&self.reader)
         .await?;
-        rows.iter()
-            .map(|row| {
-                let units: String = row.try_get("units")?;
-                Ok(MetricRow {
-                    name: row.try_get("name")?,
-                    paper: units == "paper",
-                    value: row.try_get("value")?,
-                })
-            })
-            .collect()
+        rows.iter().map(metric_from_row).collect()
     }
 
     /// The request an experiment was submitted with (JSON, as stored).
@@ -915,49 +854,6 @@ where
     })
 }
 
-/// The query of a run listing, after `prefix` (empty, or `EXPLAIN QUERY PLAN `).
-fn list_runs_query(
-    prefix: &str,
-    filter: &RunFilter,
-    before_seq: Option<i64>,
-    limit: u32,
-) -> QueryBuilder<Sqlite> {
-    // A tag filter walks the tag's run_tags entries newest first (its primary key is (tag,
-    // run_seq)) and stops at a page: `seq IN (SELECT ...)` would first collect every run with the
-    // tag, which for a tag most runs carry is the whole table.
-    let (from, seq) = match &filter.tag {
-        Some(_) => (
-            "run_tags JOIN runs ON runs.seq = run_tags.run_seq",
-            "run_tags.run_seq",
-        ),
-        None => ("runs", "seq"),
-    };
-    let mut query: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
-        "{prefix}SELECT {RUN_SUMMARY_COLUMNS} FROM {from} WHERE 1 = 1"
-    ));
-    if let Some(tag) = &filter.tag {
-        query.push(" AND run_tags.tag = ").push_bind(tag.clone());
-    }
-    if let Some(status) = filter.status {
-        query.push(" AND status = ").push_bind(status.as_str());
-    }
-    if let Some(key) = &filter.controller_key {
-        query.push(" AND controller_key = ").push_bind(key.clone());
-    }
-    if let Some(experiment) = &filter.experiment_id {
-        query
-            .push(" AND experiment_id = ")
-            .push_bind(experiment.clone());
-    }
-    if let Some(before) = before_seq {
-        query.push(format!(" AND {seq} < ")).push_bind(before);
-    }
-    query
-        .push(format!(" ORDER BY {seq} DESC LIMIT "))
-        .push_bind(i64::from(limit));
-    query
-}
-
 /// The experiment an idempotency key was used for, when the key is `experiment`'s: the same
 /// experiment when the request matches, a conflict when it does not.
 async fn replayed_experiment(
@@ -987,17 +883,6 @@ async fn replayed_experiment(
             .fetch_all(&mut *tx)
             .await?;
     Ok(Some(InsertOutcome::ReplayedExperiment { id, run_ids }))
-}
-
-fn experiment_from_row(row: &SqliteRow) -> DbResult<ExperimentRecord> {
-    let tags: String = row.try_get("tags_json")?;
-    Ok(ExperimentRecord {
-        seq: row.try_get("seq")?,
-        id: row.try_get("id")?,
-        name: row.try_get("name")?,
-        tags: serde_json::from_str(&tags).unwrap_or_default(),
-        created_ms: row.try_get("created_ms")?,
-    })
 }
 
 /// Writes a run's trace inside the caller's transaction.

@@ -10,13 +10,17 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions, PgRow};
+use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::{Postgres, QueryBuilder, Row};
 
+use super::rows::{
+    experiment_from_row, list_runs_query, metric_from_row, run_from_row, whole_scenario,
+};
 use super::{
     BatchOptions, CancelOutcome, ChunkRow, DbResult, ExperimentRecord, InsertOutcome,
-    MetricColumnRun, MetricRow, NewExperiment, NewRun, RunFilter, RunRecord, RunStatus, SeriesRow,
-    TraceInfo, controller_key, decode_error,
+    MetricColumnRun, MetricRow, NewExperiment, NewRun, RUN_COLUMNS, RUN_SCENARIO_COLUMNS,
+    RUN_SUMMARY_COLUMNS, RunFilter, RunRecord, RunStatus, SeriesRow, TraceInfo, controller_key,
+    decode_error,
 };
 use crate::clock::now_ms;
 use crate::storage::StorageHealth;
@@ -35,91 +39,6 @@ pub struct PgStore {
     pool: PgPool,
     url: Arc<str>,
     health: Arc<StorageHealth>,
-}
-
-pub(super) const RUN_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, scenario_json, \
-     scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate, worker";
-
-const RUN_SUMMARY_COLUMNS: &str = "seq, id, experiment_id, position, label, name, tags_json, controller, '' AS scenario_json, \
-     scenario_hash, code_version, duration_s, status, outcome, outcome_time_s, attempts, progress, error, \
-     wall_time_s, created_ms, started_ms, finished_ms, keep_trace, trace_decimate, worker";
-
-const RUN_SCENARIO_COLUMNS: &str = "scenario_patch_json, \
-     (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json";
-
-pub(super) fn run_from_row(row: &PgRow) -> DbResult<RunRecord> {
-    let status: String = row.try_get("status")?;
-    let outcome: Option<String> = row.try_get("outcome")?;
-    let tags: String = row.try_get("tags_json")?;
-    Ok(RunRecord {
-        seq: row.try_get("seq")?,
-        id: row.try_get("id")?,
-        experiment_id: row.try_get("experiment_id")?,
-        position: row.try_get("position")?,
-        label: row.try_get("label")?,
-        name: row.try_get("name")?,
-        tags: serde_json::from_str(&tags).unwrap_or_default(),
-        controller: row.try_get("controller")?,
-        scenario_json: row.try_get("scenario_json")?,
-        scenario_hash: row.try_get("scenario_hash")?,
-        code_version: row.try_get("code_version")?,
-        duration_s: row.try_get("duration_s")?,
-        status: status
-            .parse()
-            .map_err(|_| decode_error("status", &status))?,
-        outcome: outcome
-            .as_deref()
-            .map(str::parse)
-            .transpose()
-            .map_err(|_| decode_error("outcome", "?"))?,
-        outcome_time_s: row.try_get("outcome_time_s")?,
-        attempts: row.try_get("attempts")?,
-        progress: row.try_get("progress")?,
-        error: row.try_get("error")?,
-        wall_time_s: row.try_get("wall_time_s")?,
-        created_ms: row.try_get("created_ms")?,
-        started_ms: row.try_get("started_ms")?,
-        finished_ms: row.try_get("finished_ms")?,
-        worker: row.try_get("worker")?,
-        attempt_workers: Vec::new(),
-        trace: super::trace_retention(row.try_get("keep_trace")?, row.try_get("trace_decimate")?),
-    })
-}
-
-/// The whole scenario of a run read with [`RUN_SCENARIO_COLUMNS`].
-pub(super) fn whole_scenario(row: &PgRow, stored: String) -> DbResult<String> {
-    let patch: Option<String> = row.try_get("scenario_patch_json")?;
-    let base: Option<String> = row.try_get("base_scenario_json")?;
-    match (patch, base) {
-        (Some(patch), Some(base)) => crate::scenario_patch::rebuild(&base, &patch)
-            .map_err(|error| decode_error("scenario_patch_json", &error)),
-        (Some(_), None) => Err(decode_error(
-            "base_scenario_json",
-            "missing for a run stored as a patch",
-        )),
-        (None, _) => Ok(stored),
-    }
-}
-
-fn experiment_from_row(row: &PgRow) -> DbResult<ExperimentRecord> {
-    let tags: String = row.try_get("tags_json")?;
-    Ok(ExperimentRecord {
-        seq: row.try_get("seq")?,
-        id: row.try_get("id")?,
-        name: row.try_get("name")?,
-        tags: serde_json::from_str(&tags).unwrap_or_default(),
-        created_ms: row.try_get("created_ms")?,
-    })
-}
-
-fn metric_from_row(row: &PgRow) -> DbResult<MetricRow> {
-    let units: String = row.try_get("units")?;
-    Ok(MetricRow {
-        name: row.try_get("name")?,
-        paper: units == "paper",
-        value: row.try_get("value")?,
-    })
 }
 
 fn tags_json(tags: &[String]) -> String {
@@ -303,37 +222,7 @@ impl PgStore {
         before_seq: Option<i64>,
         limit: u32,
     ) -> DbResult<Vec<RunRecord>> {
-        // As on SQLite: a tag filter walks the tag's run_tags rows newest first.
-        let (from, seq) = match &filter.tag {
-            Some(_) => (
-                "run_tags JOIN runs ON runs.seq = run_tags.run_seq",
-                "run_tags.run_seq",
-            ),
-            None => ("runs", "seq"),
-        };
-        let mut query: QueryBuilder<Postgres> = QueryBuilder::new(format!(
-            "SELECT {RUN_SUMMARY_COLUMNS} FROM {from} WHERE 1 = 1"
-        ));
-        if let Some(tag) = &filter.tag {
-            query.push(" AND run_tags.tag = ").push_bind(tag.clone());
-        }
-        if let Some(status) = filter.status {
-            query.push(" AND status = ").push_bind(status.as_str());
-        }
-        if let Some(key) = &filter.controller_key {
-            query.push(" AND controller_key = ").push_bind(key.clone());
-        }
-        if let Some(experiment) = &filter.experiment_id {
-            query
-                .push(" AND experiment_id = ")
-                .push_bind(experiment.clone());
-        }
-        if let Some(before) = before_seq {
-            query.push(format!(" AND {seq} < ")).push_bind(before);
-        }
-        query
-            .push(format!(" ORDER BY {seq} DESC LIMIT "))
-            .push_bind(i64::from(limit));
+        let mut query = list_runs_query::<Postgres>("", filter, before_seq, limit);
         let rows = query.build().fetch_all(&self.pool).await?;
         rows.iter().map(run_from_row).collect()
     }

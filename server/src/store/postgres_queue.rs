@@ -114,7 +114,7 @@ impl PgStore {
         let Some(row) = row else {
             return Ok(None);
         };
-        let scenario_json = super::postgres::whole_scenario(&row, row.try_get("scenario_json")?)?;
+        let scenario_json = super::rows::whole_scenario(&row, row.try_get("scenario_json")?)?;
         Ok(Some(Claim {
             run_id: row.try_get("id")?,
             token,
