@@ -18,10 +18,11 @@ use serde_json::{Value, json};
 use crate::helpers::{test_database, test_postgres};
 
 const SERVER: &str = env!("CARGO_BIN_EXE_rovlab-server");
-/// Short leases so a killed worker's run comes back within a second or two.
+/// Short leases so a killed worker's run comes back within a few seconds (not 1 s: on a loaded
+/// 2-core machine a live worker then missed three renewals in a row and its run failed).
 const NODE_FLAGS: [&str; 6] = [
     "--lease-seconds",
-    "1",
+    "3",
     "--reap-interval-seconds",
     "0.2",
     "--shutdown-grace-seconds",
