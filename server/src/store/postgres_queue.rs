@@ -19,6 +19,19 @@ use crate::trace_codec;
 /// The `NOTIFY` channel told when runs are queued (new, handed back or reaped).
 pub const QUEUED_CHANNEL: &str = "rovlab_queued";
 
+/// A CTE that makes its statement's own transaction commit without waiting for the WAL flush
+/// (`synchronous_commit = off`, local to it), for claims and lease renewals only: losing one in a
+/// crash of PostgreSQL is harmless. Every later write names the claim token, so a worker whose
+/// claim was lost stores nothing, and its run, queued again after recovery, runs once more; a lost
+/// renewal only brings a lease's end closer. Submissions and results keep PostgreSQL's durable
+/// commit (a client was told 202, a run was shown done). The flush is most of a claim's latency
+/// on a durable server, and one of the three a run needed.
+macro_rules! sync_off {
+    () => {
+        "sync_off AS (SELECT set_config('synchronous_commit', 'off', true))"
+    };
+}
+
 fn lease_end(lease: Duration) -> i64 {
     now_ms() + lease.as_millis() as i64
 }
@@ -91,9 +104,12 @@ impl PgStore {
         worker: &str,
     ) -> DbResult<Option<Claim>> {
         let token = new_id("claim");
-        // The attempt's row is written by the same statement (a data-modifying CTE).
-        let row = sqlx::query(
-            "WITH claimed AS (UPDATE runs SET status = 'running', claim_token = $1, lease_expires_ms = $2, \
+        // The attempt's row is written by the same statement (a data-modifying CTE), which
+        // commits without waiting for its WAL flush ([`sync_off`]).
+        let row = sqlx::query(concat!(
+            "WITH ",
+            sync_off!(),
+            ", claimed AS (UPDATE runs SET status = 'running', claim_token = $1, lease_expires_ms = $2, \
              attempts = attempts + 1, started_ms = $3, progress = 0, worker = $4 \
              WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED) \
              AND (SELECT COUNT(*) FROM (SELECT 1 FROM runs WHERE status = 'queued' LIMIT $5) AS queued) > $6 \
@@ -101,8 +117,8 @@ impl PgStore {
              (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json), \
              attempt AS (INSERT INTO run_attempts (run_id, attempt, worker, claimed_ms) \
              SELECT id, attempts, $4, $3 FROM claimed) \
-             SELECT * FROM claimed",
-        )
+             SELECT claimed.* FROM claimed CROSS JOIN sync_off"
+        ))
         .bind(&token)
         .bind(lease_end(lease))
         .bind(now_ms())
@@ -129,10 +145,14 @@ impl PgStore {
     }
 
     pub async fn renew(&self, claim: &Claim, lease: Duration, progress: f64) -> DbResult<Renewal> {
-        let cancel: Option<bool> = sqlx::query_scalar(
-            "UPDATE runs SET lease_expires_ms = $1, progress = $2 \
-             WHERE id = $3 AND claim_token = $4 AND status = 'running' RETURNING cancel_requested",
-        )
+        // Without waiting for the WAL flush, as a claim ([`sync_off`]).
+        let cancel: Option<bool> = sqlx::query_scalar(concat!(
+            "WITH ",
+            sync_off!(),
+            ", renewed AS (UPDATE runs SET lease_expires_ms = $1, progress = $2 \
+             WHERE id = $3 AND claim_token = $4 AND status = 'running' RETURNING cancel_requested) \
+             SELECT renewed.cancel_requested FROM renewed CROSS JOIN sync_off"
+        ))
         .bind(lease_end(lease))
         .bind(progress)
         .bind(&claim.run_id)
