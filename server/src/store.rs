@@ -630,30 +630,27 @@ impl SqliteStore {
         experiment_id: &str,
         names: &[&str],
     ) -> DbResult<Vec<(String, MetricRow)>> {
-        let mut query = QueryBuilder::<Sqlite>::new(
-            "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
-             WHERE r.experiment_id = ",
-        );
-        query.push_bind(experiment_id).push(" AND m.name IN (");
-        let mut separated = query.separated(", ");
-        for name in names {
-            separated.push_bind(*name);
-        }
-        query.push(")");
-        let rows = query.build().fetch_all(&self.reader).await?;
+        let rows = experiment_metrics_query("", experiment_id, names)
+            .build()
+            .fetch_all(&self.reader)
+            .await?;
         rows.iter()
-            .map(|row| {
-                let units: String = row.try_get("units")?;
-                Ok((
-                    row.try_get("run_id")?,
-                    MetricRow {
-                        name: row.try_get("name")?,
-                        paper: units == "paper",
-                        value: row.try_get("value")?,
-                    },
-                ))
-            })
+            .map(|row| Ok((row.try_get("run_id")?, metric_from_row(row)?)))
             .collect()
+    }
+
+    /// SQLite's plan for [`SqliteStore::experiment_metrics`], one `detail` per step (for the
+    /// query-plan test).
+    pub async fn experiment_metrics_plan(
+        &self,
+        experiment_id: &str,
+        names: &[&str],
+    ) -> DbResult<Vec<String>> {
+        let rows = experiment_metrics_query("EXPLAIN QUERY PLAN ", experiment_id, names)
+            .build()
+            .fetch_all(&self.reader)
+            .await?;
+        rows.iter().map(|row| row.try_get("detail")).collect()
     }
 
     /// The base scenario of a batch's runs (JSON), if the experiment has one.
@@ -923,4 +920,29 @@ pub(crate) async fn insert_trace(
         insert.build().execute(&mut *tx).await?;
     }
     Ok(())
+}
+
+/// The named metrics (both unit systems) of an experiment's runs, after `prefix` (empty, or
+/// `EXPLAIN QUERY PLAN `). `CROSS JOIN` keeps `runs` the outer loop (SQLite's documented way to
+/// fix the join order): left to itself the planner walked `metrics_by_name` over every run in the
+/// database and looked each one's experiment up, 1.7 s instead of 55 ms for 10 000 runs of an
+/// experiment among 100 000. Both units are named so every lookup is a whole primary key.
+fn experiment_metrics_query(
+    prefix: &str,
+    experiment_id: &str,
+    names: &[&str],
+) -> QueryBuilder<Sqlite> {
+    let mut query = QueryBuilder::<Sqlite>::new(format!(
+        "{prefix}SELECT m.run_id, m.units, m.name, m.value FROM runs r CROSS JOIN metrics m \
+         ON m.run_id = r.id WHERE r.experiment_id = "
+    ));
+    query
+        .push_bind(experiment_id.to_owned())
+        .push(" AND m.units IN ('si', 'paper') AND m.name IN (");
+    let mut separated = query.separated(", ");
+    for name in names {
+        separated.push_bind((*name).to_owned());
+    }
+    query.push(")");
+    query
 }

@@ -107,6 +107,21 @@ impl Store {
         }
     }
 
+    /// SQLite's plan for the metrics of an experiment's runs (metric columns and tables), for
+    /// the query-plan test; an error on PostgreSQL, as for [`Store::list_runs_plan`].
+    pub async fn experiment_metrics_plan(
+        &self,
+        experiment_id: &str,
+        names: &[&str],
+    ) -> DbResult<Vec<String>> {
+        match self {
+            Store::Sqlite(store) => store.experiment_metrics_plan(experiment_id, names).await,
+            Store::Postgres(_) => Err(sqlx::Error::Protocol(
+                "query plans are reported for SQLite only".into(),
+            )),
+        }
+    }
+
     /// SQLite's plan for [`Store::list_runs`] with `filter` (for the query-plan test); an
     /// error on PostgreSQL, whose planner is checked by its own statistics.
     pub async fn list_runs_plan(&self, filter: &RunFilter) -> DbResult<Vec<String>> {

@@ -105,6 +105,32 @@ async fn every_list_filter_searches_an_index() {
         );
     }
 
+    // Metric columns of an experiment: its runs by the experiment index, then each run's
+    // metrics by primary key (not every run's metric of that name, looked up by run).
+    let plan = store
+        .experiment_metrics_plan(
+            &fixture.large_experiment_id,
+            &["rmse_z", "rms_thrust_rate_4"],
+        )
+        .await
+        .unwrap();
+    let text = plan.join("; ");
+    assert!(
+        plan.first()
+            .is_some_and(|step| step.starts_with("SEARCH r USING INDEX runs_by_experiment")),
+        "metric columns: runs of the experiment first: {text}"
+    );
+    assert!(
+        plan.iter()
+            .any(|step| step
+                .starts_with("SEARCH m USING PRIMARY KEY (run_id=? AND units=? AND name=?)")),
+        "metric columns: each metric by primary key: {text}"
+    );
+    assert!(
+        !plan.iter().any(|step| step.contains("metrics_by_name")),
+        "metric columns: not through every run's metric of that name: {text}"
+    );
+
     // The fixture is what its spec says.
     let count = |filter: RunFilter| {
         let store = store.clone();
