@@ -323,3 +323,53 @@ async fn the_openapi_document_names_the_new_figure_and_option() {
     assert_eq!(per_run["schema"]["type"], "boolean", "{per_run}");
     app.stop().await;
 }
+
+#[tokio::test]
+async fn a_heavy_run_has_eight_thrust_panels_and_its_thrusts_read_back() {
+    // The BlueROV2 Heavy's eight thrusters: Figure 8 gets a panel each, and the stored trace
+    // gives thrust_1 ... thrust_8 (which once failed: the reader derived thrusts the Kaxan's way).
+    let app = spawn_app().await;
+    let id = finished_run(
+        &app,
+        &json!({
+            "preset": "paper",
+            "controller": "pid",
+            "vehicle": "bluerov2_heavy",
+            "overrides": {"simulation": {"duration_s": 40.0}}
+        }),
+    )
+    .await;
+    let thrust = figure(&app, &format!("/v1/runs/{id}/figures/thrust.svg")).await;
+    assert_has(&thrust, "(a) thruster 1", "panel");
+    assert_has(&thrust, "(h) thruster 8", "panel");
+    assert!(
+        !thrust.iter().any(|text| text.starts_with("(i) ")),
+        "eight panels, no ninth: {thrust:?}"
+    );
+    let response = app
+        .get(&format!(
+            "/v1/runs/{id}/trace?channels=t,thrust_1,thrust_8&format=csv"
+        ))
+        .await;
+    assert_eq!(response.status(), 200);
+    let csv = response.text().await.unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("t,thrust_1,thrust_8"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|line| line.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(
+        rows.len(),
+        4001,
+        "40 s (through the pickup at 35 s) at 0.01 s, both ends"
+    );
+    assert!(
+        rows.iter()
+            .all(|row| row.len() == 3 && row.iter().all(|v| v.is_finite()))
+    );
+    assert!(
+        rows.iter().any(|row| row[2] != 0.0),
+        "thruster 8 pushes at some point"
+    );
+    app.stop().await;
+}
