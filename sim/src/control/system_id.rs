@@ -139,37 +139,48 @@ impl ParameterStructure {
     }
 }
 
-/// The data Z^N of (34) as the sufficient statistics of the one-step predictor.
+/// The data Z^N of (34) as the sufficient statistics Σzzᵀ, ΣΔx·zᵀ, Σ‖Δx‖² of the one-step
+/// predictor Δx = Φ·z, over `S` states and `R` regressors: the 4-DOF fit here
+/// ([`IdentificationData`]) and the 6-DOF one (`system_id_6dof`) share it.
 #[derive(Debug, Clone, PartialEq)]
-pub struct IdentificationData {
+pub struct Moments<const S: usize, const R: usize> {
     /// h: the time between x(k) and x(k+1) (s).
     pub sample_time: f64,
     count: usize,
-    zz: SMatrix<f64, REGRESSORS, REGRESSORS>,
-    dz: IncrementMap,
+    pub(crate) zz: SMatrix<f64, R, R>,
+    pub(crate) dz: SMatrix<f64, S, R>,
     dd: f64,
 }
 
+/// The 4-DOF data: 8 states, z = [x; u; 1].
+pub type IdentificationData = Moments<STATES, REGRESSORS>;
+
 impl IdentificationData {
+    /// One record of Z^N: state, input held over the step, next state.
+    pub fn push(&mut self, state: &StateVector, input: &Vector4<f64>, next: &StateVector) {
+        self.push_increment(&regressor(state, input), &(next - state));
+    }
+}
+
+impl<const S: usize, const R: usize> Moments<S, R> {
     pub fn new(sample_time: f64) -> Self {
         Self {
             sample_time,
             count: 0,
             zz: SMatrix::zeros(),
-            dz: IncrementMap::zeros(),
+            dz: SMatrix::zeros(),
             dd: 0.0,
         }
     }
 
-    /// One record of Z^N: state, input held over the step, next state.
-    pub fn push(&mut self, state: &StateVector, input: &Vector4<f64>, next: &StateVector) {
-        let z = regressor(state, input);
-        let dx = next - state;
+    /// One record as its regressor z and increment Δx = x(k+1) − x(k); a record with a
+    /// non-finite value is left out.
+    pub fn push_increment(&mut self, z: &SVector<f64, R>, dx: &SVector<f64, S>) {
         if !z.iter().chain(dx.iter()).all(|v| v.is_finite()) {
             return;
         }
-        self.zz.ger(1.0, &z, &z, 1.0);
-        self.dz.ger(1.0, &dx, &z, 1.0);
+        self.zz.ger(1.0, z, z, 1.0);
+        self.dz.ger(1.0, dx, z, 1.0);
         self.dd += dx.norm_squared();
         self.count += 1;
     }
@@ -187,7 +198,7 @@ impl IdentificationData {
     }
 
     /// Σ‖Δx − Φ·z‖² over the data (the criterion (37) of the one-step predictor).
-    pub fn sum_of_squares(&self, map: &IncrementMap) -> f64 {
+    pub fn sum_of_squares(&self, map: &SMatrix<f64, S, R>) -> f64 {
         let zz = self.zz.symmetric_part();
         (self.dd - 2.0 * (map.component_mul(&self.dz)).sum() + (map * zz).component_mul(map).sum())
             .max(0.0)
@@ -195,32 +206,32 @@ impl IdentificationData {
 
     /// Σzzᵀ = L·Lᵀ and C with ΣΔx·zᵀ = C·Lᵀ, so that the criterion is ‖Φ·L − C‖² + (Σ‖Δx‖² − ‖C‖²).
     /// Directions the data never excite (relative eigenvalue below 1e-12) are dropped.
-    fn square_root(&self) -> (DMatrix<f64>, DMatrix<f64>, f64) {
+    pub(crate) fn square_root(&self) -> (DMatrix<f64>, DMatrix<f64>, f64) {
         let zz = self.zz.symmetric_part();
-        let scale = SVector::<f64, REGRESSORS>::from_fn(|i, _| {
+        // Dynamic sizes: nalgebra's eigen-decomposition of a const-generic size needs bounds
+        // its callers cannot name; the algorithm (and every operation in it) is the same.
+        let scale = DVector::from_fn(R, |i, _| {
             let d = zz[(i, i)];
             if d > 0.0 { d.sqrt() } else { 1.0 }
         });
-        let normalised = SMatrix::<f64, REGRESSORS, REGRESSORS>::from_fn(|i, j| {
-            zz[(i, j)] / (scale[i] * scale[j])
-        });
+        let normalised = DMatrix::from_fn(R, R, |i, j| zz[(i, j)] / (scale[i] * scale[j]));
         let eigen = normalised.symmetric_eigen();
         let largest = eigen.eigenvalues.max().max(0.0);
-        let kept: Vec<usize> = (0..REGRESSORS)
+        let kept: Vec<usize> = (0..R)
             .filter(|&i| eigen.eigenvalues[i] > 1e-12 * largest)
             .collect();
-        let mut l = DMatrix::zeros(REGRESSORS, kept.len());
-        let mut c = DMatrix::zeros(STATES, kept.len());
+        let mut l = DMatrix::zeros(R, kept.len());
+        let mut c = DMatrix::zeros(S, kept.len());
         for (col, &i) in kept.iter().enumerate() {
             let lambda = eigen.eigenvalues[i];
             let v = eigen.eigenvectors.column(i);
-            for r in 0..REGRESSORS {
+            for r in 0..R {
                 l[(r, col)] = scale[r] * v[r] * lambda.sqrt();
             }
             // C = ΣΔx·zᵀ·D⁻¹·V·Λ^(−1/2).
-            for s in 0..STATES {
+            for s in 0..S {
                 let mut acc = 0.0;
-                for r in 0..REGRESSORS {
+                for r in 0..R {
                     acc += self.dz[(s, r)] * v[r] / scale[r];
                 }
                 c[(s, col)] = acc / lambda.sqrt();

@@ -17,7 +17,7 @@ use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 use crate::control::linear_model_6dof::{
     AUGMENTED, FullModel, INPUT_NAMES, INPUTS, InputVector, STATE_NAMES, STATES, StateVector,
 };
-use crate::control::system_id::{ConstantInputEntries, ParameterCoupling, PemSettings};
+use crate::control::system_id::{ConstantInputEntries, Moments, ParameterCoupling, PemSettings};
 
 /// Regressor z = [x; u; 1] (19).
 pub const REGRESSORS: usize = AUGMENTED;
@@ -99,96 +99,17 @@ impl FullStructure {
     }
 }
 
-/// The data Z^N as the sufficient statistics Σzzᵀ, ΣΔx·zᵀ, Σ‖Δx‖² of the one-step predictor.
-#[derive(Debug, Clone, PartialEq)]
-pub struct FullIdentificationData {
-    /// h: the time between x(k) and x(k+1) (s).
-    pub sample_time: f64,
-    count: usize,
-    zz: SMatrix<f64, REGRESSORS, REGRESSORS>,
-    dz: IncrementMap,
-    dd: f64,
-}
+/// The data Z^N over the 12-state model: the 4-DOF fit's sufficient statistics at these sizes.
+pub type FullIdentificationData = Moments<STATES, REGRESSORS>;
 
 impl FullIdentificationData {
-    pub fn new(sample_time: f64) -> Self {
-        Self {
-            sample_time,
-            count: 0,
-            zz: SMatrix::zeros(),
-            dz: IncrementMap::zeros(),
-            dd: 0.0,
-        }
-    }
-
     /// One record: state, input τ_η held over the step, next state.
     pub fn push(&mut self, state: &StateVector, input: &InputVector, next: &StateVector) {
         let mut z = Regressor::zeros();
         z.fixed_rows_mut::<STATES>(0).copy_from(state);
         z.fixed_rows_mut::<INPUTS>(STATES).copy_from(input);
         z[REGRESSORS - 1] = 1.0;
-        let dx = next - state;
-        if !z.iter().chain(dx.iter()).all(|v| v.is_finite()) {
-            return;
-        }
-        self.zz.ger(1.0, &z, &z, 1.0);
-        self.dz.ger(1.0, &dx, &z, 1.0);
-        self.dd += dx.norm_squared();
-        self.count += 1;
-    }
-
-    pub fn clear(&mut self) {
-        *self = Self::new(self.sample_time);
-    }
-
-    pub fn len(&self) -> usize {
-        self.count
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.count == 0
-    }
-
-    /// Σ‖Δx − Φ·z‖² over the data, criterion (37).
-    pub fn sum_of_squares(&self, map: &IncrementMap) -> f64 {
-        let zz = self.zz.symmetric_part();
-        (self.dd - 2.0 * (map.component_mul(&self.dz)).sum() + (map * zz).component_mul(map).sum())
-            .max(0.0)
-    }
-
-    /// Σzzᵀ = L·Lᵀ and C with ΣΔx·zᵀ = C·Lᵀ over the excited directions (relative eigenvalue
-    /// above 1e-12), as the 4-DOF fit: the criterion is ‖Φ·L − C‖² + (Σ‖Δx‖² − ‖C‖²).
-    fn square_root(&self) -> (DMatrix<f64>, DMatrix<f64>, f64) {
-        let zz = self.zz.symmetric_part();
-        let scale = SVector::<f64, REGRESSORS>::from_fn(|i, _| {
-            let d = zz[(i, i)];
-            if d > 0.0 { d.sqrt() } else { 1.0 }
-        });
-        let normalised = SMatrix::<f64, REGRESSORS, REGRESSORS>::from_fn(|i, j| {
-            zz[(i, j)] / (scale[i] * scale[j])
-        });
-        let eigen = normalised.symmetric_eigen();
-        let largest = eigen.eigenvalues.max().max(0.0);
-        let kept: Vec<usize> = (0..REGRESSORS)
-            .filter(|&i| eigen.eigenvalues[i] > 1e-12 * largest)
-            .collect();
-        let mut l = DMatrix::zeros(REGRESSORS, kept.len());
-        let mut c = DMatrix::zeros(STATES, kept.len());
-        for (col, &i) in kept.iter().enumerate() {
-            let root = eigen.eigenvalues[i].sqrt();
-            let v = eigen.eigenvectors.column(i);
-            for r in 0..REGRESSORS {
-                l[(r, col)] = scale[r] * v[r] * root;
-            }
-            for s in 0..STATES {
-                let acc: f64 = (0..REGRESSORS)
-                    .map(|r| self.dz[(s, r)] * v[r] / scale[r])
-                    .sum();
-                c[(s, col)] = acc / root;
-            }
-        }
-        let floor = self.dd - c.norm_squared();
-        (l, c, floor)
+        self.push_increment(&z, &(next - state));
     }
 }
 
