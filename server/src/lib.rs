@@ -18,6 +18,7 @@ pub mod result_writer;
 pub mod run_control;
 pub mod scenario_patch;
 pub mod service;
+pub mod simulation_thread;
 pub mod storage;
 pub mod store;
 pub mod telemetry;

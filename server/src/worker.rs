@@ -1,9 +1,10 @@
-//! The worker pool: claims runs from the queue and simulates them on threads of their own.
+//! The worker pool: claims runs from the queue and simulates them on a thread of each worker's own.
 //!
-//! Each worker is an async task that claims a run, hands the simulation to a thread at a lowered
-//! priority (CPU work never runs on the async runtime), and meanwhile renews the lease. The
-//! simulation's stop closure (called by the core every ~100 plant steps) publishes progress and checks the run's
-//! [`RunControl`]: cancellation, the per-run wall-time limit, a lost lease, or shutdown.
+//! Each worker is an async task that claims a run, hands the simulation to its long-lived
+//! simulation thread at a lowered priority ([`SimulationThread`]: CPU work never runs on the async
+//! runtime), and meanwhile renews the lease. The simulation's stop closure (called by the core
+//! every ~100 plant steps) publishes progress and checks the run's [`RunControl`]: cancellation,
+//! the per-run wall-time limit, a lost lease, or shutdown.
 //!
 //! A worker sees the rest of the server only through a [`WorkerContext`]: the store, the event
 //! bus, the registry of running runs, the telemetry and the submission signal.
@@ -24,6 +25,7 @@ use crate::queue::{self, Claim, EncodedSeries, FinishedRun, Renewal};
 use crate::result_writer::ResultWriter;
 use crate::run_control::{Registry, RunControl, StopReason};
 use crate::service::events::{EventBus, RunEvent};
+use crate::simulation_thread::{self, SimulationThread};
 use crate::storage::{FAULT_LOG_INTERVAL, Throttle, fault_cause, warn_fault};
 use crate::store::{DbResult, MetricRow, Store};
 use crate::telemetry::{Phase as RunPhase, Telemetry};
@@ -78,6 +80,7 @@ static STORE_LOG: Throttle = Throttle::new(FAULT_LOG_INTERVAL);
 pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::Receiver<Phase>) {
     let mut storing: Option<tokio::task::JoinHandle<()>> = None;
     let mut next: Option<Prefetched> = None;
+    let simulator = SimulationThread::start();
     loop {
         if *phase.borrow() != Phase::Running {
             break;
@@ -96,7 +99,7 @@ pub async fn run_worker(context: WorkerContext, index: usize, mut phase: watch::
                 let executed = Notify::new();
                 let (store, prefetched) = tokio::join!(
                     async {
-                        let store = execute(&context, Arc::new(claim), started)
+                        let store = execute(&context, &simulator, Arc::new(claim), started)
                             .instrument(span)
                             .await;
                         executed.notify_one();
@@ -216,9 +219,14 @@ async fn wait_stored(storing: Option<tokio::task::JoinHandle<()>>) {
     }
 }
 
-/// What the simulation thread hands back.
+/// How a simulation thread ended: its output, or the message of the panic that ended it.
+type Joined = simulation_thread::Outcome<Simulated>;
+
+/// What the simulation thread hands back (the result itself is dropped there, encoded: its
+/// memory goes back to the thread's own malloc arena).
 struct Simulated {
-    result: Result<RunResult, String>,
+    /// The simulation's error, if it failed.
+    result: Result<(), String>,
     wall_time: Duration,
     encoded: Option<FinishedRun>,
     /// Time spent encoding the result after the simulation.
@@ -239,6 +247,7 @@ enum Settled {
 /// that task (or hands the run back, or drops it).
 async fn execute(
     context: &WorkerContext,
+    simulator: &SimulationThread,
     claim: Arc<Claim>,
     started: Instant,
 ) -> Option<tokio::task::JoinHandle<()>> {
@@ -246,7 +255,7 @@ async fn execute(
     context.events.publish(running_event(&claim, 0.0));
     info!("run started");
     let mut lease_until = Instant::now() + context.lease;
-    let simulation = spawn_simulation(context, &claim, control.clone());
+    let simulation = spawn_simulation(context, simulator, &claim, control.clone());
     let joined = renew_until_done(context, &claim, &control, simulation, &mut lease_until).await;
     if let Ok(simulated) = &joined {
         context
@@ -294,13 +303,10 @@ fn running_event(claim: &Claim, progress: f64) -> RunEvent {
     }
 }
 
-/// How a simulation thread ended: its output, or the message of the panic that ended it.
-type Joined = Result<Simulated, String>;
-
-/// Starts the simulation of `claim` on a thread of its own ([`on_own_thread`]), at a lowered
-/// priority.
+/// Starts the simulation of `claim` on the worker's simulation thread.
 fn spawn_simulation(
     context: &WorkerContext,
+    simulator: &SimulationThread,
     claim: &Claim,
     control: Arc<RunControl>,
 ) -> impl Future<Output = Joined> + use<> {
@@ -311,9 +317,8 @@ fn spawn_simulation(
     let duration_s = claim.duration_s;
     let trace = claim.trace;
     let span = tracing::Span::current();
-    on_own_thread(move || {
+    simulator.run(move || {
         let _span = span.enter();
-        lower_thread_priority();
         simulate(
             &scenario_json,
             &control,
@@ -323,47 +328,6 @@ fn spawn_simulation(
             Encoding { duration_s, trace },
         )
     })
-}
-
-/// Runs `work` on a new thread; its output, or the message of the panic that ended it.
-///
-/// Not on tokio's blocking pool: a pool thread keeps the nice value a simulation gives it (an
-/// unprivileged thread cannot raise its priority again), so a submission resolved later on that
-/// thread would wait behind the simulations. A thread per run costs some 30 µs against ~10 ms of
-/// simulating. Should no thread be available, the work runs on the pool after all.
-fn on_own_thread<T: Send + 'static>(
-    work: impl FnOnce() -> T + Send + 'static,
-) -> impl Future<Output = Result<T, String>> {
-    let (sender, receiver) = tokio::sync::oneshot::channel();
-    // The thread takes the work out of the slot; should it not start, the pool does.
-    let slot = Arc::new(std::sync::Mutex::new(Some((work, sender))));
-    let on_thread = slot.clone();
-    let spawned = std::thread::Builder::new()
-        .name("rovlab-simulation".into())
-        .spawn(move || run_caught(&on_thread));
-    async move {
-        if let Err(error) = spawned {
-            warn!(%error, "no simulation thread could be started; simulating on the blocking pool");
-            let _ = tokio::task::spawn_blocking(move || run_caught(&slot)).await;
-        }
-        receiver
-            .await
-            .unwrap_or_else(|_| Err("the simulation thread ended without a result".into()))
-    }
-}
-
-/// The slot [`on_own_thread`] hands its thread: the work and where its outcome goes.
-type WorkSlot<F, T> =
-    std::sync::Mutex<Option<(F, tokio::sync::oneshot::Sender<Result<T, String>>)>>;
-
-/// Runs the work held in `slot` (once), sending its output or its panic's message.
-fn run_caught<T, F: FnOnce() -> T>(slot: &WorkSlot<F, T>) {
-    let taken = slot.lock().map(|mut slot| slot.take()).ok().flatten();
-    if let Some((work, sender)) = taken {
-        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(work))
-            .map_err(|payload| panic_message(payload.as_ref()));
-        let _ = sender.send(outcome);
-    }
 }
 
 /// What the stored result needs beside the simulation's output.
@@ -415,7 +379,7 @@ fn simulate(
             )
         });
     Simulated {
-        result,
+        result: result.map(drop),
         wall_time,
         encoded,
         encode_time: encoding_started.elapsed(),
@@ -544,14 +508,6 @@ fn settle(joined: Joined, control: &RunControl) -> Settled {
     }
 }
 
-fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
-    payload
-        .downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| payload.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "unknown panic".into())
-}
-
 /// Stores an ended run's result, retrying with backoff while the store refuses it (a full disk)
 /// and renewing the lease meanwhile when the store allows; the attempt is not spent. At the end
 /// of the lease the result is given up and the run noted, so the reaper re-queues it without
@@ -615,24 +571,6 @@ fn announce_stored(context: &WorkerContext, claim: &Claim, finished: &FinishedRu
         ..running_event(claim, finished.progress)
     });
 }
-
-/// Simulations yield the CPU to the async runtime: with as many workers as cores, a submission
-/// would otherwise wait for a time slice behind the simulations. On Linux the nice value is per
-/// thread; elsewhere this does nothing.
-fn lower_thread_priority() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: plain system calls about the calling thread; no pointers are involved.
-    unsafe {
-        let thread = libc::gettid() as libc::id_t;
-        if libc::getpriority(libc::PRIO_PROCESS, thread) < SIMULATION_NICE {
-            libc::setpriority(libc::PRIO_PROCESS, thread, SIMULATION_NICE);
-        }
-    }
-}
-
-/// Nice value of simulation threads (0 is normal, 19 the lowest priority).
-#[cfg(target_os = "linux")]
-const SIMULATION_NICE: libc::c_int = 10;
 
 pub(crate) fn failed(error: String, wall_time: Duration) -> FinishedRun {
     FinishedRun {
@@ -761,38 +699,4 @@ fn decimated(data: &[Vec<f64>], stride: u32) -> Option<Vec<Vec<f64>>> {
             .map(|values| values.iter().step_by(stride).copied().collect())
             .collect(),
     )
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[tokio::test]
-    async fn work_on_its_own_thread_returns_its_output_or_its_panic() {
-        assert_eq!(on_own_thread(|| 6 * 7).await, Ok(42));
-        let panicked = on_own_thread(|| -> u32 { panic!("the model blew up") }).await;
-        assert_eq!(panicked, Err("the model blew up".to_string()));
-    }
-
-    /// A simulation lowers its thread's priority for good; the blocking pool, where submissions
-    /// are resolved, must not inherit that.
-    #[cfg(target_os = "linux")]
-    #[tokio::test]
-    async fn a_lowered_simulation_leaves_the_blocking_pool_at_normal_priority() {
-        let priority = || {
-            // SAFETY: a plain system call about the calling thread.
-            unsafe { libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t) }
-        };
-        let normal = tokio::task::spawn_blocking(priority).await.unwrap();
-        let lowered = on_own_thread(move || {
-            lower_thread_priority();
-            priority()
-        })
-        .await
-        .unwrap();
-        assert_eq!(lowered, normal.max(SIMULATION_NICE));
-        for _ in 0..4 {
-            assert_eq!(tokio::task::spawn_blocking(priority).await.unwrap(), normal);
-        }
-    }
 }
