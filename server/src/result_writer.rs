@@ -13,11 +13,14 @@ use tokio::sync::{mpsc, oneshot};
 use crate::queue::{self, Claim, FinishedRun};
 use crate::store::{DbResult, Store};
 
-/// Most runs stored in one transaction.
-pub const MAX_GROUP: usize = 16;
-/// Most trace bytes stored in one transaction (a group holds at least one run): submissions wait
-/// for the writer while a group is written, so a group is kept to a few milliseconds of writing.
-pub const MAX_GROUP_BYTES: usize = 2 << 20;
+/// Most runs stored in one transaction. Submissions wait for the writer while a group is
+/// written, so a group is kept to a few runs' rows (each run's metrics and ~30 trace chunks; it
+/// was 16 runs): a transaction costs little beyond its rows (no fsync per commit at
+/// `synchronous = NORMAL`). What it did to submit p99 is in the README (throughput).
+pub const MAX_GROUP: usize = 4;
+/// Most trace bytes stored in one transaction (a group holds at least one run): about two full
+/// paper-run traces, a few milliseconds of writing.
+pub const MAX_GROUP_BYTES: usize = 1 << 20;
 
 struct Pending {
     claim: Arc<Claim>,
