@@ -31,8 +31,12 @@ const ZSTD_LEVEL: i32 = 1;
 /// 1: previous sample, 2: linear, 3: quadratic). Orders above 1 only pay off for smooth signals,
 /// which is what a trace at 100 Hz mostly holds.
 const MAX_ORDER: u8 = 10;
-/// Rows on which the predictor order is chosen.
-const ORDER_PROBE_ROWS: usize = 1024;
+/// The predictor order is chosen on [`PROBE_WINDOWS`] windows of [`PROBE_WINDOW_ROWS`] rows
+/// spread evenly over the chunk (the first at its start, the last at its end): 256 rows that see
+/// the whole run, where the first 1024 rows (10 s of a paper run) cost four times as much to try
+/// every order on and saw only its start.
+const PROBE_WINDOWS: usize = 4;
+const PROBE_WINDOW_ROWS: usize = 64;
 
 #[derive(Debug, thiserror::Error)]
 pub enum CodecError {
@@ -125,17 +129,10 @@ pub fn encode_trace(
 /// Encodes one run of samples (see the module docs for the format).
 pub fn encode_chunk(values: &[f64]) -> Vec<u8> {
     // The predictor whose residuals have the fewest significant bits compresses best. Estimating
-    // that on the first rows is much cheaper than compressing with every predictor (and, measured
-    // on the paper runs, within 2.5% of choosing by compressed size).
-    let probe = &values[..values.len().min(ORDER_PROBE_ROWS)];
+    // that on a sample of rows is much cheaper than compressing with every predictor (and,
+    // measured on the paper runs, within 2.5% of choosing by compressed size).
     let order = (0..=MAX_ORDER)
-        .min_by_key(|&order| {
-            let mut bits = 0u64;
-            for_each_residual(probe, order, |_, w| {
-                bits += u64::from(64 - w.leading_zeros())
-            });
-            bits
-        })
+        .min_by_key(|&order| probe_bits(values, order))
         .expect("at least one predictor");
     let shuffled = shuffled_residuals(values, order);
     // The header byte, then the compressed frame written in place after it.
@@ -146,6 +143,32 @@ pub fn encode_chunk(values: &[f64]) -> Vec<u8> {
         .expect("zstd compression into a buffer of the bound cannot fail");
     blob.truncate(1 + written);
     blob
+}
+
+/// Significant bits of the residuals of the predictor of `order` on the probe windows (see
+/// [`PROBE_WINDOWS`]). A window after the start is predicted from the samples before it, as the
+/// encoder predicts it.
+fn probe_bits(values: &[f64], order: u8) -> u64 {
+    let mut bits = 0u64;
+    let mut count = |skip: usize, window: &[f64]| {
+        for_each_residual(window, order, |i, word| {
+            if i >= skip {
+                bits += u64::from(64 - word.leading_zeros());
+            }
+        })
+    };
+    let n = values.len();
+    if n <= PROBE_WINDOWS * PROBE_WINDOW_ROWS {
+        count(0, values);
+        return bits;
+    }
+    let last_start = n - PROBE_WINDOW_ROWS;
+    for window in 0..PROBE_WINDOWS {
+        let start = window * last_start / (PROBE_WINDOWS - 1);
+        let history = start.min(usize::from(order));
+        count(history, &values[start - history..start + PROBE_WINDOW_ROWS]);
+    }
+    bits
 }
 
 thread_local! {
@@ -222,17 +245,37 @@ fn residuals(values: &[f64], order: u8) -> Vec<u64> {
     words
 }
 
-/// [`residuals`] byte-shuffled (see [`shuffle`]), without the intermediate words.
+/// [`residuals`] byte-shuffled (see [`shuffle`]). The words of [`SHUFFLE_BLOCK`] rows at a time
+/// are gathered on the stack and written out plane by plane: eight sequential (vectorised)
+/// stores instead of eight scattered byte stores per sample.
 fn shuffled_residuals(values: &[f64], order: u8) -> Vec<u8> {
     let n = values.len();
     let mut out = vec![0u8; n * 8];
+    if n == 0 {
+        return out;
+    }
+    let write = |out: &mut [u8], words: &[u64], first: usize| {
+        for (k, plane) in out.chunks_exact_mut(n).enumerate() {
+            let shift = 8 * k as u32;
+            for (byte, word) in plane[first..first + words.len()].iter_mut().zip(words) {
+                *byte = (word >> shift) as u8;
+            }
+        }
+    };
+    let mut block = [0u64; SHUFFLE_BLOCK];
     for_each_residual(values, order, |i, word| {
-        for (k, byte) in word.to_le_bytes().into_iter().enumerate() {
-            out[k * n + i] = byte;
+        block[i % SHUFFLE_BLOCK] = word;
+        if i % SHUFFLE_BLOCK == SHUFFLE_BLOCK - 1 {
+            write(&mut out, &block, i + 1 - SHUFFLE_BLOCK);
         }
     });
+    let rest = n % SHUFFLE_BLOCK;
+    write(&mut out, &block[..rest], n - rest);
     out
 }
+
+/// Rows whose residual words [`shuffled_residuals`] holds at a time (2 KiB of stack).
+const SHUFFLE_BLOCK: usize = 256;
 
 /// Calls `emit(i, residual)` for every sample in order. The predictor's order is a constant of
 /// each instance ([`residuals_of`]), so its loop unrolls; the arithmetic is [`predict`]'s, term
@@ -337,6 +380,48 @@ mod tests {
                 residuals(&values[..3], order).len(),
                 3,
                 "shorter than the order"
+            );
+        }
+    }
+
+    /// Significant bits of the residuals of `order` over every row of `values`.
+    fn all_rows_bits(values: &[f64], order: u8) -> u64 {
+        residuals(values, order)
+            .iter()
+            .map(|w| u64::from(64 - w.leading_zeros()))
+            .sum()
+    }
+
+    #[test]
+    fn the_probe_picks_an_order_nearly_as_good_as_trying_every_row() {
+        let smooth: Vec<f64> = (0..7001).map(|i| (i as f64 * 0.002).sin() * 4.0).collect();
+        let rough: Vec<f64> = (0..7001)
+            .map(|i| ((i * 7919) % 1013) as f64 / 7.0)
+            .collect();
+        // Still for its first 2000 rows, then a smooth manoeuvre: a probe of the start alone
+        // would pick the order of a constant.
+        let late: Vec<f64> = (0..7001)
+            .map(|i| match i {
+                0..2000 => 1.5,
+                _ => 1.5 + ((i - 2000) as f64 * 0.003).sin() * 0.7,
+            })
+            .collect();
+        let short: Vec<f64> = (0..100).map(|i| (i as f64 * 0.05).cos()).collect();
+        for (name, values) in [
+            ("smooth", &smooth),
+            ("rough", &rough),
+            ("late", &late),
+            ("short", &short),
+        ] {
+            let chosen = encode_chunk(values)[0];
+            let best = (0..=MAX_ORDER)
+                .map(|order| all_rows_bits(values, order))
+                .min()
+                .unwrap();
+            let bits = all_rows_bits(values, chosen);
+            assert!(
+                bits as f64 <= best as f64 * 1.05,
+                "{name}: order {chosen} has {bits} bits, the best {best}"
             );
         }
     }
