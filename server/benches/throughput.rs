@@ -17,10 +17,6 @@ use rovlab_server::app::Application;
 use rovlab_server::config::Config;
 use serde_json::{Value, json};
 
-/// The server binary's allocator (`server/src/main.rs`), so the bench measures what it runs.
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 const CLIENTS: usize = 8;
 const PHASES: [&str; 4] = ["claim", "simulate", "encode", "store"];
 

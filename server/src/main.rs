@@ -6,11 +6,6 @@ use tracing_subscriber::EnvFilter;
 use rovlab_server::app::{Application, shutdown_signal};
 use rovlab_server::config::{Config, Role};
 
-/// mimalloc rather than glibc's malloc: the simulation, encoding and async threads allocate and
-/// free many short-lived buffers (see the README's throughput section for what it measured).
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let mut config = Config::parse();
