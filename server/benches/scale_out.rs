@@ -135,6 +135,7 @@ fn new_run(index: usize) -> NewRun {
         idempotency_key: None,
         request_hash: None,
         trace: rovlab_server::domain::TraceRetention::None,
+        seed: None,
     }
 }
 

@@ -7,7 +7,7 @@ use sqlx::{QueryBuilder, Sqlite};
 use rovlab_sim::experiment::metrics::MetricsAccumulator;
 use rovlab_sim::experiment::presets::suite;
 
-use crate::store::{SqliteStore, Store, controller_key};
+use crate::store::{SqliteStore, Store, controller_key, seed_text};
 
 /// What to generate.
 #[derive(Debug, Clone)]
@@ -70,11 +70,13 @@ struct SyntheticRun {
 /// gets label `payload.mass_kg=<m>`; 90 % of runs are done (with the full metric set, SI and
 /// paper), 5 % failed, 5 % cancelled; every run has the tag `fixture`, one in 1000 `rare`.
 pub async fn insert_fixture(store: &Store, spec: &FixtureSpec) -> anyhow::Result<Fixture> {
-    let scenarios: Vec<(String, String)> = suite("paper", None)?
+    // (label, JSON, seed column) of each suite scenario.
+    let scenarios: Vec<(String, String, Option<String>)> = suite("paper", None)?
         .into_iter()
         .map(|(label, scenario)| {
             let json = serde_json::to_string(&scenario).unwrap_or_default();
-            (label, json)
+            let seed = seed_text((scenario.seed != 0).then_some(scenario.seed));
+            (label, json, seed)
         })
         .collect();
     let metrics = MetricsAccumulator::new(0.01).finish(None, 0.0);
@@ -179,7 +181,7 @@ pub async fn insert_fixture(store: &Store, spec: &FixtureSpec) -> anyhow::Result
 async fn insert_batch(
     store: &SqliteStore,
     runs: &[SyntheticRun],
-    scenarios: &[(String, String)],
+    scenarios: &[(String, String, Option<String>)],
     metric_names: &[(&'static str, String)],
     salt: u64,
 ) -> anyhow::Result<()> {
@@ -188,7 +190,7 @@ async fn insert_batch(
         let mut insert = QueryBuilder::<Sqlite>::new(
             "INSERT INTO runs (id, experiment_id, position, label, name, tags_json, controller, controller_key, \
              scenario_json, scenario_hash, code_version, duration_s, status, outcome, attempts, progress, \
-             wall_time_s, created_ms, started_ms, finished_ms) ",
+             wall_time_s, created_ms, started_ms, finished_ms, seed) ",
         );
         insert.push_values(batch, |mut row, run| {
             let done = run.status == "done";
@@ -211,7 +213,8 @@ async fn insert_batch(
                 .push_bind(done.then_some(0.006))
                 .push_bind(0_i64)
                 .push_bind(Some(0_i64))
-                .push_bind(Some(1_i64));
+                .push_bind(Some(1_i64))
+                .push_bind(scenarios[run.scenario].2.clone());
         });
         insert.build().execute(&mut *tx).await?;
     }

@@ -209,8 +209,8 @@ pub async fn insert_running(
     let seq: i64 = sqlx::query_scalar(
         "INSERT INTO runs (id, label, name, tags_json, controller, controller_key, scenario_json, \
          scenario_hash, code_version, duration_s, created_ms, client, keep_trace, trace_decimate, status, \
-         claim_token, lease_expires_ms, attempts, started_ms, progress, worker) \
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, 1, ?, 0, ?) RETURNING seq",
+         claim_token, lease_expires_ms, attempts, started_ms, progress, worker, seed) \
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, 1, ?, 0, ?, ?) RETURNING seq",
     )
     .bind(&run.id)
     .bind(&run.label)
@@ -230,6 +230,7 @@ pub async fn insert_running(
     .bind(lease_end(lease))
     .bind(now)
     .bind(worker)
+    .bind(crate::store::seed_text(run.seed))
     .fetch_one(&mut *tx)
     .await?;
     for tag in &run.tags {

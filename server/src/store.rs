@@ -128,6 +128,15 @@ pub struct NewRun {
     pub request_hash: Option<String>,
     /// How much of the trace to store when the run ends (metrics are always stored).
     pub trace: TraceRetention,
+    /// The scenario's `seed` (none when it is 0, which the canonical JSON leaves out), stored in
+    /// its own column so the metric columns never read the scenario text.
+    pub seed: Option<u64>,
+}
+
+/// How `runs.seed` holds a u64: its decimal digits as TEXT (an SQL integer is an i64, a seed may
+/// be up to u64::MAX). The migration `20261217000100_run_seed` writes the same form.
+pub fn seed_text(seed: Option<u64>) -> Option<String> {
+    seed.map(|seed| seed.to_string())
 }
 
 #[derive(Debug, Clone, Default)]
@@ -226,9 +235,10 @@ pub struct MetricColumnRun {
     pub controller: String,
     pub status: String,
     pub tags_json: String,
+    /// Read only with drawn parameters asked of the runs.
     pub scenario_patch_json: Option<String>,
-    /// The `seed` of a run stored whole, as JSON text (a u64 keeps every digit).
-    pub whole_seed: Option<String>,
+    /// `runs.seed`: the decimal digits of the scenario's u64 seed ([`seed_text`]).
+    pub seed: Option<String>,
     pub whole_scenario: Option<String>,
 }
 
@@ -437,8 +447,8 @@ impl SqliteStore {
             let seq: i64 = sqlx::query_scalar(
                 "INSERT INTO runs (id, experiment_id, position, label, name, tags_json, controller, controller_key, \
                  scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, created_ms, \
-                 scenario_patch_json, client, keep_trace, trace_decimate) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
+                 scenario_patch_json, client, keep_trace, trace_decimate, seed) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
             )
             .bind(&run.id)
             .bind(experiment.map(|e| e.id.as_str()))
@@ -463,6 +473,7 @@ impl SqliteStore {
             .bind(options.client)
             .bind(run.trace.stride().is_some())
             .bind(run.trace.stride().map_or(1, i64::from))
+            .bind(seed_text(run.seed))
             .fetch_one(&mut *tx)
             .await?;
             for tag in &run.tags {
@@ -665,19 +676,19 @@ impl SqliteStore {
     }
 
     /// The runs of an experiment in position order, for metric columns; `with_whole` also reads
-    /// the whole scenario of runs stored whole.
+    /// their scenarios as stored (patch, or whole), else no scenario text at all.
     pub async fn metric_column_runs(
         &self,
         experiment_id: &str,
         with_whole: bool,
     ) -> DbResult<Vec<MetricColumnRun>> {
         let rows = sqlx::query(
-            "SELECT id, label, controller, status, tags_json, scenario_patch_json, \
-               CASE WHEN scenario_patch_json IS NULL AND instr(scenario_json, '\"seed\"') > 0 \
-                 THEN scenario_json -> '$.seed' END AS whole_seed, \
+            "SELECT id, label, controller, status, tags_json, seed, \
+               CASE WHEN ? THEN scenario_patch_json END AS scenario_patch_json, \
                CASE WHEN scenario_patch_json IS NULL AND ? THEN scenario_json END AS whole_scenario \
              FROM runs WHERE experiment_id = ? ORDER BY position, seq",
         )
+        .bind(with_whole)
         .bind(with_whole)
         .bind(experiment_id)
         .fetch_all(&self.reader)
@@ -846,7 +857,7 @@ where
         status: row.try_get("status")?,
         tags_json: row.try_get("tags_json")?,
         scenario_patch_json: row.try_get("scenario_patch_json")?,
-        whole_seed: row.try_get("whole_seed")?,
+        seed: row.try_get("seed")?,
         whole_scenario: row.try_get("whole_scenario")?,
     })
 }

@@ -34,6 +34,8 @@ pub struct BatchRun {
     pub patch: Option<String>,
     /// How much of the trace to store (none for Monte Carlo samples beyond `keep_traces`).
     pub trace: crate::domain::TraceRetention,
+    /// The scenario's seed, none when 0 ([`crate::store::NewRun::seed`]).
+    pub seed: Option<u64>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -84,6 +86,7 @@ pub fn expand(
             &source_field(request, index),
         )?;
         batch.runs.push(BatchRun {
+            seed: run.seed(),
             controller: run.scenario.controller_label(),
             duration_s: run.scenario.duration_s(),
             scenario_json: if patch.is_some() {

@@ -135,6 +135,7 @@ impl Service {
             idempotency_key: None,
             request_hash: None,
             trace: run.trace,
+            seed: run.seed,
         }
     }
 

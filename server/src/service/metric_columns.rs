@@ -79,8 +79,6 @@ impl MetricRunRow {
 /// Where a run's scenario values are: its replacements of the batch's base, or the whole JSON.
 struct RunScenario<'a> {
     patch: Option<String>,
-    /// `scenario_json -> '$.seed'` of a run stored whole.
-    whole_seed: Option<String>,
     whole: Option<String>,
     base: Option<&'a serde_json::Value>,
 }
@@ -88,13 +86,6 @@ struct RunScenario<'a> {
 impl RunScenario<'_> {
     fn replacements(&self) -> Option<Vec<crate::scenario_patch::Replacement>> {
         serde_json::from_str(self.patch.as_deref()?).ok()
-    }
-
-    fn seed(&self) -> Option<u64> {
-        match self.replacements() {
-            Some(patch) => value_at(&patch, self.base, "/seed")?.as_u64(),
-            None => self.whole_seed.as_deref()?.parse().ok(),
-        }
     }
 
     /// The number at each pointer (skipped where there is none).
@@ -235,9 +226,8 @@ impl Service {
             .experiment_base_scenario(&request.experiment_id)
             .await?;
         let base: Option<serde_json::Value> = base.and_then(|b| serde_json::from_str(&b).ok());
-        // A run of a batch is stored as replacements of the batch's base scenario (small: parsed
-        // here); a run stored whole is read whole only when drawn parameters are asked of it,
-        // else the store picks out its seed (as JSON text, so a u64 seed keeps every digit).
+        // The seed is a column of its own; the scenarios (a batch run's replacements of the base,
+        // or a run stored whole) are read only when drawn parameters are asked of them.
         let runs = self
             .inner
             .store
@@ -249,7 +239,6 @@ impl Service {
             let tags = run.tags_json;
             let scenario = RunScenario {
                 patch: run.scenario_patch_json,
-                whole_seed: run.whole_seed,
                 whole: run.whole_scenario,
                 base: base.as_ref(),
             };
@@ -261,7 +250,7 @@ impl Service {
                     ServiceError::Internal(format!("a run has the status {status:?}"))
                 })?,
                 tags: serde_json::from_str(&tags).unwrap_or_default(),
-                seed: scenario.seed(),
+                seed: run.seed.as_deref().and_then(|seed| seed.parse().ok()),
                 drawn: scenario.numbers_at(&drawn_paths),
                 values: vec![None; names.len()],
             });

@@ -146,6 +146,11 @@ pub struct ResolvedRun {
 }
 
 impl ResolvedRun {
+    /// The scenario's seed; 0 (left out of the canonical JSON) is none.
+    pub fn seed(&self) -> Option<u64> {
+        (self.scenario.seed != 0).then_some(self.scenario.seed)
+    }
+
     pub(crate) fn new(label: Option<String>, scenario: Scenario) -> Self {
         let scenario_json =
             serde_json::to_string(&scenario.to_value()).expect("a scenario serialises");

@@ -50,6 +50,7 @@ impl Service {
             idempotency_key: None,
             request_hash: None,
             trace: resolved.trace,
+            seed: resolved.seed(),
         }
     }
 

@@ -157,8 +157,8 @@ impl PgStore {
             let seq: i64 = sqlx::query_scalar(
                 "INSERT INTO runs (id, experiment_id, position, label, name, tags_json, controller, controller_key, \
                  scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, created_ms, \
-                 scenario_patch_json, client, keep_trace, trace_decimate) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19) \
+                 scenario_patch_json, client, keep_trace, trace_decimate, seed) \
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20) \
                  RETURNING seq",
             )
             .bind(&run.id)
@@ -184,6 +184,7 @@ impl PgStore {
             .bind(options.client)
             .bind(run.trace.stride().is_some())
             .bind(run.trace.stride().map_or(1, i64::from))
+            .bind(super::seed_text(run.seed))
             .fetch_one(&mut *tx)
             .await?;
             insert_tags(&mut tx, seq, &run.tags).await?;
@@ -369,8 +370,8 @@ impl PgStore {
         with_whole: bool,
     ) -> DbResult<Vec<MetricColumnRun>> {
         let rows = sqlx::query(
-            "SELECT id, label, controller, status, tags_json, scenario_patch_json, \
-               CASE WHEN scenario_patch_json IS NULL THEN (scenario_json::JSON -> 'seed')::TEXT END AS whole_seed, \
+            "SELECT id, label, controller, status, tags_json, seed, \
+               CASE WHEN $1 THEN scenario_patch_json END AS scenario_patch_json, \
                CASE WHEN scenario_patch_json IS NULL AND $1 THEN scenario_json END AS whole_scenario \
              FROM runs WHERE experiment_id = $2 ORDER BY position, seq",
         )

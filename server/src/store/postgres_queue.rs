@@ -51,8 +51,8 @@ impl PgStore {
         let seq: i64 = sqlx::query_scalar(
             "INSERT INTO runs (id, label, name, tags_json, controller, controller_key, scenario_json, \
              scenario_hash, code_version, duration_s, created_ms, client, keep_trace, trace_decimate, status, \
-             claim_token, lease_expires_ms, attempts, started_ms, progress, worker) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, 'running', $15, $16, 1, $11, 0, $17) \
+             claim_token, lease_expires_ms, attempts, started_ms, progress, worker, seed) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, 'running', $15, $16, 1, $11, 0, $17, $18) \
              RETURNING seq",
         )
         .bind(&run.id)
@@ -72,6 +72,7 @@ impl PgStore {
         .bind(&token)
         .bind(lease_end(lease))
         .bind(worker)
+        .bind(crate::store::seed_text(run.seed))
         .fetch_one(&mut *tx)
         .await?;
         for tag in &run.tags {

@@ -68,6 +68,7 @@ pub(crate) fn new_run(id: &str) -> NewRun {
         idempotency_key: None,
         request_hash: None,
         trace: Default::default(),
+        seed: None,
     }
 }
 

@@ -19,6 +19,7 @@ mod queries;
 mod reads;
 mod retention;
 mod runs;
+mod seeds;
 mod series;
 mod shared_store;
 mod space;
