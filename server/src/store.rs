@@ -641,7 +641,7 @@ impl SqliteStore {
         experiment_id: &str,
         names: &[&str],
     ) -> DbResult<Vec<(String, MetricRow)>> {
-        let rows = experiment_metrics_query("", experiment_id, names)
+        let rows = experiment_metrics_query("", experiment_id, &["si", "paper"], names)
             .build()
             .fetch_all(&self.reader)
             .await?;
@@ -657,10 +657,15 @@ impl SqliteStore {
         experiment_id: &str,
         names: &[&str],
     ) -> DbResult<Vec<String>> {
-        let rows = experiment_metrics_query("EXPLAIN QUERY PLAN ", experiment_id, names)
-            .build()
-            .fetch_all(&self.reader)
-            .await?;
+        let rows = experiment_metrics_query(
+            "EXPLAIN QUERY PLAN ",
+            experiment_id,
+            &["si", "paper"],
+            names,
+        )
+        .build()
+        .fetch_all(&self.reader)
+        .await?;
         rows.iter().map(|row| row.try_get("detail")).collect()
     }
 
@@ -696,14 +701,27 @@ impl SqliteStore {
         rows.iter().map(metric_column_run).collect()
     }
 
-    /// The named metrics (both unit systems) of every run of an experiment: `(run id, metric)`.
+    /// The named metrics of every run of an experiment, SI and with `with_paper` paper units too:
+    /// `(run id, metric)`.
     pub async fn experiment_metric_values(
         &self,
         experiment_id: &str,
         names: &[String],
+        with_paper: bool,
     ) -> DbResult<Vec<(String, MetricRow)>> {
         let names: Vec<&str> = names.iter().map(String::as_str).collect();
-        self.experiment_metrics(experiment_id, &names).await
+        let units: &[&str] = if with_paper {
+            &["si", "paper"]
+        } else {
+            &["si"]
+        };
+        let rows = experiment_metrics_query("", experiment_id, units, &names)
+            .build()
+            .fetch_all(&self.reader)
+            .await?;
+        rows.iter()
+            .map(|row| Ok((row.try_get("run_id")?, metric_from_row(row)?)))
+            .collect()
     }
 
     /// The named metrics of every run of an experiment, by run id, in one query: SI values, and
@@ -941,6 +959,7 @@ pub(crate) async fn insert_trace(
 fn experiment_metrics_query(
     prefix: &str,
     experiment_id: &str,
+    units: &[&str],
     names: &[&str],
 ) -> QueryBuilder<Sqlite> {
     let mut query = QueryBuilder::<Sqlite>::new(format!(
@@ -949,7 +968,12 @@ fn experiment_metrics_query(
     ));
     query
         .push_bind(experiment_id.to_owned())
-        .push(" AND m.units IN ('si', 'paper') AND m.name IN (");
+        .push(" AND m.units IN (");
+    let mut separated = query.separated(", ");
+    for units in units {
+        separated.push_bind((*units).to_owned());
+    }
+    query.push(") AND m.name IN (");
     let mut separated = query.separated(", ");
     for name in names {
         separated.push_bind((*name).to_owned());

@@ -282,7 +282,7 @@ impl Service {
         let values = self
             .inner
             .store
-            .experiment_metric_values(experiment_id, names)
+            .experiment_metric_values(experiment_id, names, units == Units::Paper)
             .await?;
         let column: std::collections::HashMap<&str, usize> = names
             .iter()

@@ -199,8 +199,8 @@ forward! {
     fn experiment_base_scenario(&self, id: &str) -> DbResult<Option<String>>;
     /// The runs of an experiment in position order, for metric columns.
     fn metric_column_runs(&self, experiment_id: &str, with_whole: bool) -> DbResult<Vec<MetricColumnRun>>;
-    /// The named metrics (both unit systems) of every run of an experiment.
-    fn experiment_metric_values(&self, experiment_id: &str, names: &[String]) -> DbResult<Vec<(String, MetricRow)>>;
+    /// The named metrics of every run of an experiment: SI, and paper units with `with_paper`.
+    fn experiment_metric_values(&self, experiment_id: &str, names: &[String], with_paper: bool) -> DbResult<Vec<(String, MetricRow)>>;
     /// The metrics of every run of an experiment, by run id: SI, and paper units with `with_paper`.
     fn metrics_of_experiment(&self, experiment_id: &str, names: &[String], with_paper: bool) -> DbResult<std::collections::HashMap<String, Vec<MetricRow>>>;
     fn trace_info(&self, run_id: &str) -> DbResult<Option<TraceInfo>>;

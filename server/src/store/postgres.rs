@@ -386,9 +386,20 @@ impl PgStore {
         &self,
         experiment_id: &str,
         names: &[String],
+        with_paper: bool,
     ) -> DbResult<Vec<(String, MetricRow)>> {
-        let names: Vec<&str> = names.iter().map(String::as_str).collect();
-        self.experiment_metrics(experiment_id, &names).await
+        let rows = sqlx::query(
+            "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
+             WHERE r.experiment_id = $1 AND m.name = ANY($2) AND (m.units = 'si' OR $3)",
+        )
+        .bind(experiment_id)
+        .bind(names.to_vec())
+        .bind(with_paper)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|row| Ok((row.try_get("run_id")?, metric_from_row(row)?)))
+            .collect()
     }
 
     pub async fn metrics_of_experiment(
