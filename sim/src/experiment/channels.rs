@@ -483,6 +483,33 @@ impl Sample<'_> {
     }
 }
 
+/// Rows a [`RowBlock`] gathers before they go to the trace's columns: small enough to stay in the
+/// L1 cache, and each column then grows by a run of values at a time (one push per value into
+/// every column per sample cost twice as much).
+pub const TRACE_BLOCK_ROWS: usize = 64;
+
+/// Logged rows not yet in the trace's columns, column-major: channel `c`'s values are
+/// `values[c·TRACE_BLOCK_ROWS..][..rows]`.
+#[derive(Debug, Clone)]
+pub struct RowBlock {
+    values: Vec<f64>,
+    rows: usize,
+}
+
+impl RowBlock {
+    /// The rows held, appended to `columns` (one per channel); the block is empty after.
+    pub fn flush(&mut self, columns: &mut [Vec<f64>]) {
+        debug_assert_eq!(columns.len() * TRACE_BLOCK_ROWS, self.values.len());
+        for (column, values) in columns
+            .iter_mut()
+            .zip(self.values.chunks_exact(TRACE_BLOCK_ROWS))
+        {
+            column.extend_from_slice(&values[..self.rows]);
+        }
+        self.rows = 0;
+    }
+}
+
 /// The channels of one run's trace, in column order: [`CHANNEL_TABLE`] expanded for a [`RunShape`].
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ChannelSet {
@@ -604,12 +631,29 @@ impl ChannelSet {
         names
     }
 
-    /// Append one row to `columns` (one per channel, in order) from the loop's values.
-    pub fn record(&self, sample: &Sample, columns: &mut [Vec<f64>]) {
-        debug_assert_eq!(columns.len(), self.frame_offsets.len());
+    /// A block of rows for [`Self::record`], one column of [`TRACE_BLOCK_ROWS`] values per channel.
+    pub fn row_block(&self) -> RowBlock {
+        RowBlock {
+            values: vec![0.0; self.len() * TRACE_BLOCK_ROWS],
+            rows: 0,
+        }
+    }
+
+    /// Append one row (one value per channel, in order) from the loop's values to `block`, and the
+    /// block to `columns` (one per channel) once it is full.
+    pub fn record(&self, sample: &Sample, block: &mut RowBlock, columns: &mut [Vec<f64>]) {
         let frame = sample.frame();
-        for (column, &at) in columns.iter_mut().zip(&self.frame_offsets) {
-            column.push(frame[at]);
+        let row = block.rows;
+        for (column, &at) in block
+            .values
+            .chunks_exact_mut(TRACE_BLOCK_ROWS)
+            .zip(&self.frame_offsets)
+        {
+            column[row] = frame[at];
+        }
+        block.rows += 1;
+        if block.rows == TRACE_BLOCK_ROWS {
+            block.flush(columns);
         }
     }
 

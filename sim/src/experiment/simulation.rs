@@ -19,7 +19,7 @@ use crate::control::{
 use crate::error::SpecError;
 use crate::estimation::ekf::{Ekf, EkfModel, EstimatorSpec, STATE_NAMES, estimation_error, nees};
 use crate::estimation::sensors::{Measurement, Sensor};
-use crate::experiment::channels::{ChannelSet, Sample};
+use crate::experiment::channels::{ChannelSet, RowBlock, Sample};
 use crate::experiment::metrics::{Metrics, MetricsAccumulator};
 use crate::experiment::scenario::{
     ControllerSpec, Evaluation, EventHandling, PayloadAction, Scenario, ThrustSignal,
@@ -193,11 +193,15 @@ struct Simulation<'a> {
     /// The last reference sample: RK4's second and third stages share their time, and the fourth
     /// stage's t + dt is often bit for bit the next step's (k + 1)·dt.
     last_reference: std::cell::Cell<(f64, ReferenceSample)>,
+    /// Where the reference found the last sample (see [`Reference::sample_near`]).
+    reference_hint: std::cell::Cell<usize>,
     metrics: MetricsAccumulator,
     stopwatch: Stopwatch,
     /// The trace's columns, written at each logged sample.
     channels: ChannelSet,
     trace: Trace,
+    /// Logged rows on their way to `trace`.
+    pending_rows: RowBlock,
     /// Steady current plus its time-varying part, advanced once per step.
     current_process: CurrentProcess,
     thruster_dynamics: ThrusterDynamics,
@@ -271,6 +275,7 @@ impl<'a> Simulation<'a> {
             last_body_force: Vector6::zeros(),
             major_calls: 0,
             last_reference: std::cell::Cell::new((f64::NAN, ReferenceSample::default())),
+            reference_hint: std::cell::Cell::new(0),
             metrics: MetricsAccumulator::new(scenario.simulation.step_s).for_vehicle(
                 scenario.vehicle.thrusters.count(),
                 scenario.control.dofs == ControlledDofs::All,
@@ -280,6 +285,7 @@ impl<'a> Simulation<'a> {
                 channels.names(),
                 steps / scenario.simulation.trace_decimation + 2,
             ),
+            pending_rows: channels.row_block(),
             channels,
             current_process: CurrentProcess::new(
                 environment.current_m_s,
@@ -353,7 +359,7 @@ impl<'a> Simulation<'a> {
         let event_due = self.event_due(*next_event, next_time, dt);
         let skip_step = event_due && sim.event_handling == EventHandling::Restart;
         if !skip_step {
-            *state = self.integrate(time, dt, state, output);
+            self.integrate(time, dt, state, output);
             self.last_body_force = output.body_force;
         }
         self.current_process.advance();
@@ -415,6 +421,7 @@ impl<'a> Simulation<'a> {
                 })
                 .collect();
         }
+        self.pending_rows.flush(&mut self.trace.data);
         RunResult {
             outcome,
             metrics,
@@ -674,27 +681,26 @@ impl<'a> Simulation<'a> {
         if cached_time == time {
             return cached;
         }
-        let sample = self.reference.sample(time);
+        let mut hint = self.reference_hint.get();
+        let sample = self.reference.sample_near(time, &mut hint);
+        self.reference_hint.set(hint);
         self.last_reference.set((time, sample));
         sample
     }
 
-    /// One RK4 step of plant and controller states. With zero-order hold the thrust of the major
-    /// step is held; per stage, the loop is evaluated again at every stage.
-    fn integrate(
-        &mut self,
-        time: f64,
-        dt: f64,
-        state: &Augmented,
-        major: &LoopOutput,
-    ) -> Augmented {
+    /// One RK4 step of plant and controller states, `state` advanced in place. With zero-order
+    /// hold the thrust of the major step is held; per stage, the loop is evaluated again at every
+    /// stage.
+    fn integrate(&mut self, time: f64, dt: f64, state: &mut Augmented, major: &LoopOutput) {
         let per_stage = self.scenario.control.evaluation == Evaluation::PerStage;
         // The classical RK4 of `dynamics::rk4_step`, element by element in its order, over the
         // entries that move only (the rest stay exactly zero): k₁…k₄ are folded into one sum
-        // ((k₁ + 2k₂) + 2k₃) + k₄ as they come, and each stage's state built in place.
+        // ((k₁ + 2k₂) + 2k₃) + k₄ as they come, and each stage's state built in place (`x`, which
+        // ends as the step's result).
         let active = self.active_entries();
         let half = 0.5 * dt;
-        let mut x = *state;
+        let start = *state;
+        let x = state;
         let mut d = Augmented::zeros();
         let mut sum = Augmented::zeros();
         for stage in 0..4 {
@@ -703,33 +709,26 @@ impl<'a> Simulation<'a> {
             // stage when evaluating per stage.
             let at_this_point = stage == 0 || per_stage;
             if stage > 0 && per_stage {
-                let output = self.evaluate(stage, time + offset, &x, true);
-                self.augmented_derivative(stage, time + offset, &x, &output, at_this_point, &mut d);
+                let output = self.evaluate(stage, time + offset, x, true);
+                self.augmented_derivative(stage, time + offset, x, &output, at_this_point, &mut d);
             } else {
-                self.augmented_derivative(stage, time + offset, &x, major, at_this_point, &mut d);
+                self.augmented_derivative(stage, time + offset, x, major, at_this_point, &mut d);
             }
             for range in active.clone() {
                 rk4_fold(
                     stage,
                     [half, dt],
-                    &state.as_slice()[range.clone()],
+                    &start.as_slice()[range.clone()],
                     &d.as_slice()[range.clone()],
                     &mut sum.as_mut_slice()[range.clone()],
                     &mut x.as_mut_slice()[range],
                 );
             }
         }
-        let mut next = x;
         if let Some(controller) = self.actuation.integrated() {
             let n = self.controller_states;
-            let mut continuous: [f64; MAX_CONTROLLER_STATES] =
-                std::array::from_fn(|i| next[12 + i]);
-            controller.limit_state(&mut continuous[..n]);
-            for i in 0..n {
-                next[12 + i] = continuous[i];
-            }
+            controller.limit_state(&mut x.as_mut_slice()[12..12 + n]);
         }
-        next
     }
 
     fn augmented_derivative(
@@ -742,10 +741,12 @@ impl<'a> Simulation<'a> {
         d: &mut Augmented,
     ) {
         let plant: State = x.fixed_rows::<12>(0).into_owned();
+        let own_attitude;
         let attitude = if at_this_point {
-            output.attitude
+            &output.attitude
         } else {
-            Attitude::new(&dynamics::pose(&plant))
+            own_attitude = Attitude::new(&dynamics::pose(&plant));
+            &own_attitude
         };
         let body_force = if self.thruster_dynamics.is_none() {
             output.body_force
@@ -760,13 +761,8 @@ impl<'a> Simulation<'a> {
                 .copy_from(&rate);
             self.thrusters.generalised_force(&applied)
         };
-        let plant_rate = dynamics::state_derivative_at(
-            &self.body,
-            &self.current,
-            &plant,
-            &body_force,
-            &attitude,
-        );
+        let plant_rate =
+            dynamics::state_derivative_at(&self.body, &self.current, &plant, &body_force, attitude);
         d.fixed_rows_mut::<12>(0).copy_from(&plant_rate);
         if let Some(controller) = self.actuation.integrated() {
             let n = self.controller_states;
@@ -866,7 +862,8 @@ impl<'a> Simulation<'a> {
             payloads_held: self.held.len(),
             estimate: self.estimate.as_ref().map(|e| e.as_slice()),
         };
-        self.channels.record(&sample, &mut self.trace.data);
+        self.channels
+            .record(&sample, &mut self.pending_rows, &mut self.trace.data);
     }
 
     /// The first time a stability criterion is broken, if now.

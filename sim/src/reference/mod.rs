@@ -34,6 +34,14 @@ pub struct ReferenceSample {
 /// A reference trajectory η_t(t), eq. (20).
 pub trait Reference: Send + Sync {
     fn sample(&self, time: f64) -> ReferenceSample;
+
+    /// [`Self::sample`] given where the previous sample was found (`hint`, updated): a run samples
+    /// times in order, so a piecewise reference mostly finds `time` in the same piece without a
+    /// search. The same value as `sample(time)` whatever the hint.
+    fn sample_near(&self, time: f64, hint: &mut usize) -> ReferenceSample {
+        let _ = hint;
+        self.sample(time)
+    }
 }
 
 /// Most waypoints a minimum-snap spec may have.

@@ -80,6 +80,26 @@ impl<const COEFFICIENTS: usize> PiecewisePolynomial<COEFFICIENTS> {
         ))
     }
 
+    /// [`Self::locate`], trying segment `hint` first (and setting it to the segment found).
+    fn locate_near(&self, time: f64, hint: &mut usize) -> Option<(usize, f64)> {
+        let segment = *hint;
+        if segment + 1 < self.knots.len()
+            && self.knots[segment] <= time
+            && time < self.knots[segment + 1]
+        {
+            // The one segment `locate`'s search would find: knots[segment] ≤ time < knots[segment + 1].
+            return Some((
+                segment,
+                (time - self.knots[segment]) * self.inverse_durations[segment],
+            ));
+        }
+        let found = self.locate(time);
+        if let Some((segment, _)) = found {
+            *hint = segment;
+        }
+        found
+    }
+
     /// The `order`-th time derivative at `time` (order 0 is the position). Derivatives above the
     /// second are not checked for overflow in `build`, so may be ∞ for extreme specs.
     pub fn derivative(&self, time: f64, order: usize) -> Vector4<f64> {
@@ -114,7 +134,18 @@ fn falling_factorial(k: usize, r: usize) -> f64 {
 
 impl<const COEFFICIENTS: usize> Reference for PiecewisePolynomial<COEFFICIENTS> {
     fn sample(&self, time: f64) -> ReferenceSample {
-        let Some((segment, tau)) = self.locate(time) else {
+        self.sample_at(time, self.locate(time))
+    }
+
+    fn sample_near(&self, time: f64, hint: &mut usize) -> ReferenceSample {
+        self.sample_at(time, self.locate_near(time, hint))
+    }
+}
+
+impl<const COEFFICIENTS: usize> PiecewisePolynomial<COEFFICIENTS> {
+    /// The sample at `time`, located (segment and τ) or outside the knots.
+    fn sample_at(&self, time: f64, located: Option<(usize, f64)>) -> ReferenceSample {
+        let Some((segment, tau)) = located else {
             return ReferenceSample {
                 position: self.derivative(time, 0),
                 ..ReferenceSample::default()

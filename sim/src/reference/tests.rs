@@ -385,6 +385,38 @@ fn sample_agrees_with_the_derivatives() {
 }
 
 #[test]
+fn a_sample_near_any_hint_is_the_searched_sample_bit_for_bit() {
+    let trajectory = mixed_waypoints().build().unwrap();
+    let knots = trajectory.knot_times().to_vec();
+    let mut times: Vec<f64> = (0..=1300).map(|step| step as f64 * 0.01 - 0.5).collect();
+    // Exactly on every knot, just either side of it, and the times outside the knots.
+    for &knot in &knots {
+        times.extend([knot, knot.next_down(), knot.next_up()]);
+    }
+    times.extend([f64::NAN, f64::INFINITY, f64::NEG_INFINITY]);
+    let same = |a: &ReferenceSample, b: &ReferenceSample| {
+        let bits = |s: &ReferenceSample| {
+            [s.position, s.velocity, s.acceleration].map(|v| v.map(f64::to_bits))
+        };
+        bits(a) == bits(b)
+    };
+    // In order (as a run samples), and from every hint, including ones past the last segment.
+    let mut running = 0;
+    for &time in &times {
+        let expected = trajectory.sample(time);
+        assert!(
+            same(&trajectory.sample_near(time, &mut running), &expected),
+            "t = {time}"
+        );
+        for start in 0..knots.len() + 2 {
+            let mut hint = start;
+            let near = trajectory.sample_near(time, &mut hint);
+            assert!(same(&near, &expected), "t = {time}, hint {start}");
+        }
+    }
+}
+
+#[test]
 fn waypoints_too_close_together_are_rejected_not_turned_into_nan() {
     let pair_apart = |gap: f64| MinimumSnapSpec {
         waypoints: vec![
