@@ -249,6 +249,39 @@ pub fn state_derivative_at(
     tau: &Vector6<f64>,
     attitude: &Attitude,
 ) -> State {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX, checked just above.
+        return unsafe { state_derivative_avx(body, current_inertial, state, tau, attitude) };
+    }
+    equations_of_motion(body, current_inertial, state, tau, attitude)
+}
+
+/// [`equations_of_motion`] compiled for AVX: the same operations in the same order on 4-wide
+/// registers (no fused multiply-add, which would round differently), so the same bits in three
+/// quarters of the instructions of the baseline x86-64 (SSE2) build.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+pub(crate) fn state_derivative_avx(
+    body: &RigidBody,
+    current_inertial: &Vector3<f64>,
+    state: &State,
+    tau: &Vector6<f64>,
+    attitude: &Attitude,
+) -> State {
+    equations_of_motion(body, current_inertial, state, tau, attitude)
+}
+
+/// Eq. (5) at a state whose attitude is given ([`state_derivative_at`] without the choice of
+/// instruction set: inlined into its caller's).
+#[inline(always)]
+pub(crate) fn equations_of_motion(
+    body: &RigidBody,
+    current_inertial: &Vector3<f64>,
+    state: &State,
+    tau: &Vector6<f64>,
+    attitude: &Attitude,
+) -> State {
     let nu = velocity(state);
     let nu_r = relative_velocity(attitude, &nu, current_inertial);
     let restoring = hydrostatic_force_trig(body, attitude.roll_pitch_trig);
@@ -322,6 +355,31 @@ mod tests {
             (eta_dot[0] - 0.7f64.cos()).abs() < 1e-12 && (eta_dot[1] - 0.7f64.sin()).abs() < 1e-12
         );
         assert!((eta_dot[5] - 0.5).abs() < 1e-12);
+    }
+
+    /// The AVX copy of eq. (5) is the baseline's bit for bit (the run takes it where the CPU has
+    /// AVX; the baseline build is what other machines run), over random states, forces, currents
+    /// and both bodies of the paper run.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx_equations_of_motion_are_the_baseline_ones_bit_for_bit() {
+        use rand::{RngExt as _, SeedableRng as _};
+        if !std::arch::is_x86_feature_detected!("avx") {
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for body in [kaxan(), with_sphere()] {
+            for _ in 0..2000 {
+                let state = State::from_fn(|_, _| rng.random_range(-2.0..2.0));
+                let tau = Vector6::from_fn(|_, _| rng.random_range(-200.0..200.0));
+                let current = Vector3::from_fn(|_, _| rng.random_range(-0.5..0.5));
+                let attitude = Attitude::new(&pose(&state));
+                let baseline = equations_of_motion(&body, &current, &state, &tau, &attitude);
+                // SAFETY: the CPU has AVX, checked above.
+                let avx = unsafe { state_derivative_avx(&body, &current, &state, &tau, &attitude) };
+                assert_eq!(avx.map(f64::to_bits), baseline.map(f64::to_bits), "{state}");
+            }
+        }
     }
 
     #[test]

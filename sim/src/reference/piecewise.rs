@@ -151,8 +151,37 @@ impl<const COEFFICIENTS: usize> PiecewisePolynomial<COEFFICIENTS> {
                 ..ReferenceSample::default()
             };
         };
-        // Horner for q, q′ and q″/2 together.
         let coefficients = &self.segments[segment];
+        let inverse = self.inverse_durations[segment];
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU has AVX, checked just above.
+            return unsafe { horner_avx(coefficients, tau, inverse) };
+        }
+        horner(coefficients, tau, inverse)
+    }
+}
+
+/// [`horner`] compiled for AVX: an axis quadruple is one register, the same operations in the same
+/// order (no fused multiply-add), so the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+pub(super) fn horner_avx<const COEFFICIENTS: usize>(
+    coefficients: &[Vector4<f64>; COEFFICIENTS],
+    tau: f64,
+    inverse: f64,
+) -> ReferenceSample {
+    horner(coefficients, tau, inverse)
+}
+
+/// q, q′ and q″ of one segment at τ (`inverse` = 1/duration): Horner for q, q′ and q″/2 together.
+#[inline(always)]
+pub(super) fn horner<const COEFFICIENTS: usize>(
+    coefficients: &[Vector4<f64>; COEFFICIENTS],
+    tau: f64,
+    inverse: f64,
+) -> ReferenceSample {
+    {
         let mut position = coefficients[COEFFICIENTS - 1];
         let mut velocity = Vector4::zeros();
         let mut half_acceleration = Vector4::zeros();
@@ -161,7 +190,6 @@ impl<const COEFFICIENTS: usize> PiecewisePolynomial<COEFFICIENTS> {
             velocity = velocity * tau + position;
             position = position * tau + c;
         }
-        let inverse = self.inverse_durations[segment];
         ReferenceSample {
             position,
             velocity: velocity * inverse,

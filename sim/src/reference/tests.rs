@@ -416,6 +416,33 @@ fn a_sample_near_any_hint_is_the_searched_sample_bit_for_bit() {
     }
 }
 
+/// The AVX copy of the Horner sums is the baseline's bit for bit (the run takes it where the CPU
+/// has AVX; the baseline build is what other machines run).
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn the_avx_horner_sums_are_the_baseline_ones_bit_for_bit() {
+    use super::piecewise::{horner, horner_avx};
+    if !std::arch::is_x86_feature_detected!("avx") {
+        return;
+    }
+    let trajectory = mixed_waypoints().build().unwrap();
+    let bits =
+        |s: &ReferenceSample| [s.position, s.velocity, s.acceleration].map(|v| v.map(f64::to_bits));
+    for (segment, coefficients) in trajectory.segments.iter().enumerate() {
+        let inverse = trajectory.inverse_durations[segment];
+        for step in 0..=1000 {
+            let tau = step as f64 / 1000.0 + 1e-4 * segment as f64;
+            // SAFETY: the CPU has AVX, checked above.
+            let avx = unsafe { horner_avx(coefficients, tau, inverse) };
+            assert_eq!(
+                bits(&avx),
+                bits(&horner(coefficients, tau, inverse)),
+                "segment {segment}, τ {tau}"
+            );
+        }
+    }
+}
+
 #[test]
 fn waypoints_too_close_together_are_rejected_not_turned_into_nan() {
     let pair_apart = |gap: f64| MinimumSnapSpec {
