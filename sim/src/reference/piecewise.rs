@@ -80,6 +80,26 @@ impl<const COEFFICIENTS: usize> PiecewisePolynomial<COEFFICIENTS> {
         ))
     }
 
+    /// [`Self::locate`], trying segment `hint` first (and setting it to the segment found).
+    fn locate_near(&self, time: f64, hint: &mut usize) -> Option<(usize, f64)> {
+        let segment = *hint;
+        if segment + 1 < self.knots.len()
+            && self.knots[segment] <= time
+            && time < self.knots[segment + 1]
+        {
+            // The one segment `locate`'s search would find: knots[segment] ≤ time < knots[segment + 1].
+            return Some((
+                segment,
+                (time - self.knots[segment]) * self.inverse_durations[segment],
+            ));
+        }
+        let found = self.locate(time);
+        if let Some((segment, _)) = found {
+            *hint = segment;
+        }
+        found
+    }
+
     /// The `order`-th time derivative at `time` (order 0 is the position). Derivatives above the
     /// second are not checked for overflow in `build`, so may be ∞ for extreme specs.
     pub fn derivative(&self, time: f64, order: usize) -> Vector4<f64> {
@@ -114,14 +134,54 @@ fn falling_factorial(k: usize, r: usize) -> f64 {
 
 impl<const COEFFICIENTS: usize> Reference for PiecewisePolynomial<COEFFICIENTS> {
     fn sample(&self, time: f64) -> ReferenceSample {
-        let Some((segment, tau)) = self.locate(time) else {
+        self.sample_at(time, self.locate(time))
+    }
+
+    fn sample_near(&self, time: f64, hint: &mut usize) -> ReferenceSample {
+        self.sample_at(time, self.locate_near(time, hint))
+    }
+}
+
+impl<const COEFFICIENTS: usize> PiecewisePolynomial<COEFFICIENTS> {
+    /// The sample at `time`, located (segment and τ) or outside the knots.
+    fn sample_at(&self, time: f64, located: Option<(usize, f64)>) -> ReferenceSample {
+        let Some((segment, tau)) = located else {
             return ReferenceSample {
                 position: self.derivative(time, 0),
                 ..ReferenceSample::default()
             };
         };
-        // Horner for q, q′ and q″/2 together.
         let coefficients = &self.segments[segment];
+        let inverse = self.inverse_durations[segment];
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU has AVX, checked just above.
+            return unsafe { horner_avx(coefficients, tau, inverse) };
+        }
+        horner(coefficients, tau, inverse)
+    }
+}
+
+/// [`horner`] compiled for AVX: an axis quadruple is one register, the same operations in the same
+/// order (no fused multiply-add), so the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+pub(super) fn horner_avx<const COEFFICIENTS: usize>(
+    coefficients: &[Vector4<f64>; COEFFICIENTS],
+    tau: f64,
+    inverse: f64,
+) -> ReferenceSample {
+    horner(coefficients, tau, inverse)
+}
+
+/// q, q′ and q″ of one segment at τ (`inverse` = 1/duration): Horner for q, q′ and q″/2 together.
+#[inline(always)]
+pub(super) fn horner<const COEFFICIENTS: usize>(
+    coefficients: &[Vector4<f64>; COEFFICIENTS],
+    tau: f64,
+    inverse: f64,
+) -> ReferenceSample {
+    {
         let mut position = coefficients[COEFFICIENTS - 1];
         let mut velocity = Vector4::zeros();
         let mut half_acceleration = Vector4::zeros();
@@ -130,7 +190,6 @@ impl<const COEFFICIENTS: usize> Reference for PiecewisePolynomial<COEFFICIENTS> 
             velocity = velocity * tau + position;
             position = position * tau + c;
         }
-        let inverse = self.inverse_durations[segment];
         ReferenceSample {
             position,
             velocity: velocity * inverse,
