@@ -10,6 +10,11 @@
 //! It prints the build profile, the load average and PostgreSQL's durability settings first, so
 //! a figure always says what it was measured on.
 //!
+//! End to end is the measure of issue 14's throughput bench: [`CLIENTS`] REST clients submit
+//! back to back, timed from the first submission until the last run is stored done.
+//! `ROVLAB_BENCH_RUNS` (default 600) sets the runs per setup, `ROVLAB_BENCH_ROUNDS` (default 3)
+//! how often the one-node pair (SQLite, then PostgreSQL, each on a fresh database) is repeated.
+//!
 //! Figures are in docs/DEPLOY.md. On a 2-core machine, more worker processes than cores cannot
 //! add throughput: the simulations share the two cores with PostgreSQL and the API.
 
@@ -22,7 +27,16 @@ use rovlab_server::store::{NewRun, Store};
 use serde_json::json;
 
 const SERVER: &str = env!("CARGO_BIN_EXE_rovlab-server");
-const RUNS: usize = 120;
+/// Concurrent REST clients submitting (as in `benches/throughput.rs`).
+const CLIENTS: usize = 8;
+
+/// A count from the environment, or its default.
+fn setting(name: &str, default: usize) -> usize {
+    std::env::var(name)
+        .ok()
+        .and_then(|value| value.parse().ok())
+        .unwrap_or(default)
+}
 
 struct Node(Child);
 
@@ -72,8 +86,8 @@ async fn fresh_postgres(server: &str, name: &str) -> String {
     url
 }
 
-/// Submits [`RUNS`] short paper runs to `base` and waits until all are done: runs/s.
-async fn runs_per_second(http: &reqwest::Client, base: &str) -> f64 {
+/// Waits until `base` answers `/readyz` (a node just started).
+async fn ready(http: &reqwest::Client, base: &str) {
     for _ in 0..300 {
         if http
             .get(format!("{base}/readyz"))
@@ -81,43 +95,73 @@ async fn runs_per_second(http: &reqwest::Client, base: &str) -> f64 {
             .await
             .is_ok_and(|r| r.status() == 200)
         {
-            break;
+            return;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    let started = Instant::now();
+}
+
+/// Submits `runs / CLIENTS` short paper runs from each of [`CLIENTS`] clients back to back: the
+/// ids, in submission order per client.
+async fn submit_all(http: &reqwest::Client, base: &str, runs: usize) -> Vec<String> {
+    let mut clients = tokio::task::JoinSet::new();
+    for client in 0..CLIENTS {
+        let (http, base) = (http.clone(), base.to_string());
+        clients.spawn(async move {
+            let mut ids = Vec::new();
+            for index in 0..runs / CLIENTS {
+                let body = json!({"preset": "paper", "controller": "pid",
+                    "name": format!("bench {client}-{index}"),
+                    "overrides": {"simulation": {"duration_s": 10.0}, "payload_events": []}});
+                let response = http
+                    .post(format!("{base}/v1/runs"))
+                    .json(&body)
+                    .send()
+                    .await
+                    .unwrap();
+                assert_eq!(response.status(), 202);
+                let id: serde_json::Value = response.json().await.unwrap();
+                ids.push(id["id"].as_str().unwrap().to_string());
+            }
+            ids
+        });
+    }
     let mut ids = Vec::new();
-    for index in 0..RUNS {
-        let body = json!({"preset": "paper", "controller": "pid", "name": format!("bench {index}"),
-            "overrides": {"simulation": {"duration_s": 10.0}, "payload_events": []}});
-        let response = http
-            .post(format!("{base}/v1/runs"))
-            .json(&body)
+    while let Some(submitted) = clients.join_next().await {
+        ids.extend(submitted.unwrap());
+    }
+    ids
+}
+
+/// Waits until the run `id` is done.
+async fn until_done(http: &reqwest::Client, base: &str, id: &str) {
+    loop {
+        let run: serde_json::Value = http
+            .get(format!("{base}/v1/runs/{id}"))
             .send()
             .await
+            .unwrap()
+            .json()
+            .await
             .unwrap();
-        assert_eq!(response.status(), 202);
-        let id: serde_json::Value = response.json().await.unwrap();
-        ids.push(id["id"].as_str().unwrap().to_string());
-    }
-    for id in &ids {
-        loop {
-            let run: serde_json::Value = http
-                .get(format!("{base}/v1/runs/{id}"))
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap();
-            if run["status"] == "done" {
-                break;
-            }
-            assert!(run["status"] != "failed", "{run}");
-            tokio::time::sleep(Duration::from_millis(20)).await;
+        if run["status"] == "done" {
+            return;
         }
+        assert!(run["status"] != "failed", "{run}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    RUNS as f64 / started.elapsed().as_secs_f64()
+}
+
+/// Runs/s end to end: `runs` short paper runs submitted by [`CLIENTS`] clients at once, from the
+/// first submission until all are done.
+async fn runs_per_second(http: &reqwest::Client, base: &str, runs: usize) -> f64 {
+    ready(http, base).await;
+    let started = Instant::now();
+    let ids = submit_all(http, base, runs).await;
+    for id in &ids {
+        until_done(http, base, id).await;
+    }
+    ids.len() as f64 / started.elapsed().as_secs_f64()
 }
 
 fn new_run(index: usize) -> NewRun {
@@ -196,20 +240,82 @@ async fn describe_conditions(server: &str) {
         load.join(" ")
     );
     let admin = sqlx::PgPool::connect(server).await.unwrap();
-    let settings: (String, String, String) = sqlx::query_as(
+    let settings: (String, String, String, String) = sqlx::query_as(
         "SELECT current_setting('server_version'), current_setting('fsync'), \
-         current_setting('synchronous_commit')",
+         current_setting('synchronous_commit'), current_setting('commit_delay')",
     )
     .fetch_one(&admin)
     .await
     .unwrap();
     admin.close().await;
     println!(
-        "scale_out: PostgreSQL {} (fsync {}, synchronous_commit {}); SQLite in WAL mode, \
-         synchronous NORMAL",
-        settings.0, settings.1, settings.2
+        "scale_out: PostgreSQL {} (fsync {}, synchronous_commit {}, commit_delay {}); SQLite in \
+         WAL mode, synchronous NORMAL",
+        settings.0, settings.1, settings.2, settings.3
     );
 }
+
+/// One node (API and a worker per core) on `database`: runs/s end to end.
+async fn one_node(http: &reqwest::Client, database: &str, runs: usize) -> f64 {
+    let cores = std::thread::available_parallelism()
+        .map_or(1, usize::from)
+        .to_string();
+    let listen = format!("127.0.0.1:{}", free_port());
+    let _node = spawn(
+        &[
+            &COMMON[..],
+            &[
+                "--workers",
+                &cores,
+                "--database",
+                database,
+                "--listen",
+                &listen,
+            ],
+        ]
+        .concat(),
+    );
+    runs_per_second(http, &format!("http://{listen}"), runs).await
+}
+
+/// One API replica and `workers` worker processes of one thread each: runs/s end to end.
+async fn replica_and_workers(
+    http: &reqwest::Client,
+    server: &str,
+    workers: usize,
+    runs: usize,
+) -> f64 {
+    let url = fresh_postgres(server, &format!("rovlab_bench_w{workers}")).await;
+    let listen = format!("127.0.0.1:{}", free_port());
+    let mut nodes = vec![spawn(
+        &[
+            &COMMON[..],
+            &["--workers", "0", "--database", &url, "--listen", &listen],
+        ]
+        .concat(),
+    )];
+    for index in 0..workers {
+        let name = format!("bench-{index}");
+        let worker = [
+            "worker",
+            "--database",
+            &url,
+            "--workers",
+            "1",
+            "--name",
+            &name,
+        ];
+        nodes.push(spawn(&[&COMMON[..], &worker[..]].concat()));
+    }
+    runs_per_second(http, &format!("http://{listen}"), runs).await
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+const COMMON: [&str; 4] = ["--lease-seconds", "10", "--max-queue", "100000"];
 
 #[tokio::main]
 async fn main() {
@@ -217,81 +323,41 @@ async fn main() {
         eprintln!("scale_out: set ROVLAB_TEST_DATABASE (run under scripts/with-postgres)");
         return;
     };
+    let runs = setting("ROVLAB_BENCH_RUNS", 600).max(CLIENTS) / CLIENTS * CLIENTS;
+    let rounds = setting("ROVLAB_BENCH_ROUNDS", 3).max(1);
     describe_conditions(&server).await;
+    println!("scale_out: {runs} runs per setup from {CLIENTS} concurrent REST clients");
     let http = reqwest::Client::new();
-    let common = ["--lease-seconds", "10", "--max-queue", "100000"];
     for workers in [1usize, 2, 4] {
-        let url = fresh_postgres(&server, &format!("rovlab_bench_w{workers}")).await;
-        let port = free_port();
-        let listen = format!("127.0.0.1:{port}");
-        let mut nodes = vec![spawn(
-            &[
-                &common[..],
-                &["--workers", "0", "--database", &url, "--listen", &listen],
-            ]
-            .concat(),
-        )];
-        for index in 0..workers {
-            let name = format!("bench-{index}");
-            nodes.push(spawn(
-                &[
-                    &common[..],
-                    &[
-                        "worker",
-                        "--database",
-                        &url,
-                        "--workers",
-                        "1",
-                        "--name",
-                        &name,
-                    ],
-                ]
-                .concat(),
-            ));
-        }
-        let rate = runs_per_second(&http, &format!("http://{listen}")).await;
+        let rate = replica_and_workers(&http, &server, workers, runs).await;
         println!(
             "postgres, 1 API replica + {workers} worker processes x 1 thread: {rate:.1} runs/s"
         );
-        drop(nodes);
     }
-    let cores = std::thread::available_parallelism()
-        .map_or(1, usize::from)
-        .to_string();
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
     let dir = tempfile::tempdir().unwrap();
-    let sqlite = dir.path().join("bench.db");
-    let mut one_node = Vec::new();
-    for (backend, database) in [
-        ("sqlite", sqlite.to_string_lossy().into_owned()),
-        (
-            "postgres",
-            fresh_postgres(&server, "rovlab_bench_node").await,
-        ),
-    ] {
-        let port = free_port();
-        let listen = format!("127.0.0.1:{port}");
-        let node = spawn(
-            &[
-                &common[..],
-                &[
-                    "--workers",
-                    &cores,
-                    "--database",
-                    &database,
-                    "--listen",
-                    &listen,
-                ],
-            ]
-            .concat(),
+    let (mut sqlite, mut postgres, mut ratios) = (vec![], vec![], vec![]);
+    for round in 0..rounds {
+        let path = dir.path().join(format!("bench{round}.db"));
+        let on_sqlite = one_node(&http, &path.to_string_lossy(), runs).await;
+        let url = fresh_postgres(&server, "rovlab_bench_node").await;
+        let on_postgres = one_node(&http, &url, runs).await;
+        println!(
+            "round {}: one node with {cores} workers: sqlite {on_sqlite:.1} runs/s, \
+             postgres {on_postgres:.1} runs/s ({:.0} %)",
+            round + 1,
+            100.0 * on_postgres / on_sqlite
         );
-        let rate = runs_per_second(&http, &format!("http://{listen}")).await;
-        println!("{backend}, one node with {cores} workers: {rate:.1} runs/s");
-        one_node.push(rate);
-        drop(node);
+        sqlite.push(on_sqlite);
+        postgres.push(on_postgres);
+        ratios.push(on_postgres / on_sqlite);
     }
     println!(
-        "postgres / sqlite, one node: {:.0} %",
-        100.0 * one_node[1] / one_node[0]
+        "one node, median of {rounds}: sqlite {:.1} runs/s, postgres {:.1} runs/s; \
+         postgres / sqlite {:.0} % (median of the rounds' ratios)",
+        median(&mut sqlite),
+        median(&mut postgres),
+        100.0 * median(&mut ratios)
     );
     let claims = dir.path().join("claims.db");
     for (backend, database) in [
