@@ -128,11 +128,24 @@ impl PgStore {
         options: BatchOptions<'_>,
     ) -> DbResult<InsertOutcome> {
         let mut tx = self.pool.begin().await?;
-        sqlx::query("SELECT pg_advisory_xact_lock($1)")
-            .bind(SUBMIT_LOCK)
-            .execute(&mut *tx)
-            .await?;
+        // The submission lock is held until the commit; the commit does not wait for its WAL
+        // flush, so the next submission need not wait for it either. The caller is answered
+        // only after [`PgStore::flush_wal`], which waits for it (see there).
+        sqlx::query(
+            "SELECT pg_advisory_xact_lock($1), set_config('synchronous_commit', 'off', true)",
+        )
+        .bind(SUBMIT_LOCK)
+        .execute(&mut *tx)
+        .await?;
         if let Some(refused) = check_batch(&mut tx, experiment, runs, &options).await? {
+            if matches!(
+                refused,
+                InsertOutcome::Replayed { .. } | InsertOutcome::ReplayedExperiment { .. }
+            ) {
+                // The replayed submission may be one still waiting for its own flush.
+                tx.rollback().await?;
+                self.flush_wal().await?;
+            }
             return Ok(refused);
         }
         let now = now_ms();
@@ -193,7 +206,23 @@ impl PgStore {
             .execute(&mut *tx)
             .await?;
         tx.commit().await?;
+        self.flush_wal().await?;
         Ok(InsertOutcome::Inserted)
+    }
+
+    /// Returns once the WAL written before it is on disk (as far as the server's `fsync` and
+    /// `synchronous_commit` settings make any commit durable): a transaction of its own writes
+    /// one WAL record (a logical-decoding message, which no table keeps) and commits durably,
+    /// and PostgreSQL flushes the WAL up to that commit, so every commit that returned before it
+    /// is flushed too. Submissions commit without waiting for their flush and call this after
+    /// their commit, outside the submission lock: concurrent submissions then share flushes
+    /// (PostgreSQL writes out every commit queued when one backend flushes), where a durable
+    /// commit under the lock paid one flush per submission, in turn.
+    pub(crate) async fn flush_wal(&self) -> DbResult<()> {
+        sqlx::query("SELECT pg_logical_emit_message(true, 'rovlab_flush', '')")
+            .execute(&self.pool)
+            .await
+            .map(|_| ())
     }
 
     pub async fn get_run(&self, id: &str) -> DbResult<Option<RunRecord>> {
