@@ -5,7 +5,7 @@
 //! stored state every second, so the end of a run is never missed. On SQLite (one process)
 //! there is nothing to relay.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -101,8 +101,48 @@ async fn listen(
     }
 }
 
+/// Most events notified in one statement.
+const RELAY_BATCH: usize = 512;
+/// Least time between two notifying statements: events gathered meanwhile go in one, and a
+/// run's progress in one only as its latest (so a node finishing hundreds of short runs a second
+/// sends a few statements a second, not one per percent of each run). The first event after a
+/// quiet spell goes at once.
+const RELAY_INTERVAL: Duration = Duration::from_millis(50);
+
+/// Events waiting to be notified, in order per run; a run's progress is replaced by later
+/// progress of the same status (watchers see a status change, and the end, always).
+#[derive(Default)]
+struct Outbox {
+    events: Vec<RunEvent>,
+    /// Where each run's last event is in `events`, while it may still be replaced.
+    replaceable: HashMap<String, usize>,
+}
+
+impl Outbox {
+    fn push(&mut self, event: RunEvent) {
+        if let Some(&at) = self.replaceable.get(&event.id)
+            && self.events[at].status == event.status
+        {
+            self.events[at] = event;
+            return;
+        }
+        if event.is_terminal() {
+            self.replaceable.remove(&event.id);
+        } else {
+            self.replaceable.insert(event.id.clone(), self.events.len());
+        }
+        self.events.push(event);
+    }
+
+    fn take(&mut self) -> Vec<RunEvent> {
+        self.replaceable.clear();
+        std::mem::take(&mut self.events)
+    }
+}
+
 /// Notifies the events of the runs this node executes: those in its registry, and the end of a
-/// run (published as it leaves the registry) unless the run is another node's.
+/// run (published as it leaves the registry) unless the run is another node's. Events gather for
+/// [`RELAY_INTERVAL`] after each statement and go in one ([`Outbox`]).
 async fn forward(
     store: &PgStore,
     events: &EventBus,
@@ -111,33 +151,61 @@ async fn forward(
     remote: &RemoteRuns,
 ) {
     let mut received = events.subscribe();
+    let mut outbox = Outbox::default();
+    let mut quiet_until = tokio::time::Instant::now();
     loop {
-        let event = match received.recv().await {
-            Ok(event) => event,
-            Err(broadcast::error::RecvError::Lagged(_)) => continue,
-            Err(broadcast::error::RecvError::Closed) => return,
+        let gather = outbox.events.is_empty() || tokio::time::Instant::now() < quiet_until;
+        let next = if gather && outbox.events.len() < RELAY_BATCH {
+            tokio::select! {
+                event = received.recv() => Some(event),
+                _ = tokio::time::sleep_until(quiet_until), if !outbox.events.is_empty() => None,
+            }
+        } else {
+            None
         };
-        // Events of runs elsewhere came from the listener: they are not sent back.
-        let local = running.progress(&event.id).is_some()
-            || (event.is_terminal()
-                && !remote.lock().expect("remote runs lock").contains(&event.id));
-        if !local {
-            continue;
+        match next {
+            Some(Ok(event)) => {
+                if is_local(&event, running, remote) {
+                    outbox.push(event);
+                }
+            }
+            Some(Err(broadcast::error::RecvError::Lagged(_))) => {}
+            Some(Err(broadcast::error::RecvError::Closed)) => return,
+            None => {
+                notify_events(store, origin, outbox.take()).await;
+                quiet_until = tokio::time::Instant::now() + RELAY_INTERVAL;
+            }
         }
-        let relayed = Relayed {
-            origin: origin.to_string(),
-            event,
-        };
-        let Ok(payload) = serde_json::to_string(&relayed) else {
-            continue;
-        };
-        if let Err(error) = sqlx::query("SELECT pg_notify($1, $2)")
-            .bind(EVENTS_CHANNEL)
-            .bind(payload)
-            .execute(store.pool())
-            .await
-        {
-            warn!(%error, "notifying a run event failed");
-        }
+    }
+}
+
+/// Whether `event` is this node's to relay: events of runs elsewhere came from the listener and
+/// are not sent back.
+fn is_local(event: &RunEvent, running: &Registry, remote: &RemoteRuns) -> bool {
+    running.progress(&event.id).is_some()
+        || (event.is_terminal() && !remote.lock().expect("remote runs lock").contains(&event.id))
+}
+
+/// One statement notifying `events` in their order (best-effort: a failure is logged).
+async fn notify_events(store: &PgStore, origin: &str, events: Vec<RunEvent>) {
+    let payloads: Vec<String> = events
+        .into_iter()
+        .filter_map(|event| {
+            let relayed = Relayed {
+                origin: origin.to_string(),
+                event,
+            };
+            serde_json::to_string(&relayed).ok()
+        })
+        .collect();
+    if let Err(error) = sqlx::query(
+        "SELECT pg_notify($1, payload) FROM UNNEST($2::TEXT[]) WITH ORDINALITY AS p(payload, n) ORDER BY n",
+    )
+    .bind(EVENTS_CHANNEL)
+    .bind(payloads)
+    .execute(store.pool())
+    .await
+    {
+        warn!(%error, "notifying run events failed");
     }
 }
