@@ -8,6 +8,10 @@
 //! encode and store (from `rovlab_run_phase_seconds_total`), and the database's bytes per run.
 //!
 //! `ROVLAB_BENCH_RUNS` (default 2000) sets the runs per retention; `ROVLAB_BENCH_QUICK=1` uses 400.
+//!
+//! On PostgreSQL when `ROVLAB_TEST_DATABASE` names a server's maintenance database (as
+//! `scripts/with-postgres` sets it; `WITH_POSTGRES_DURABLE=1` for its durable defaults): the
+//! same runs on a fresh database there, its durability settings printed first.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -97,7 +101,11 @@ async fn bench() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(if quick { 400 } else { 2000 });
     let dir = tempfile::tempdir().unwrap();
-    let database = dir.path().join("throughput.db");
+    let postgres = std::env::var("ROVLAB_TEST_DATABASE").ok();
+    let database = match &postgres {
+        Some(server) => fresh_postgres(server).await,
+        None => dir.path().join("throughput.db"),
+    };
     let mut config = Config::with_database(database.clone());
     config.listen = "127.0.0.1:0".parse().unwrap();
     config.max_queue = 1_000_000;
@@ -185,6 +193,9 @@ async fn bench() {
             "  worker time per run ({workers} workers): {}",
             split.join(", ")
         );
+        if postgres.is_some() {
+            continue;
+        }
         let stored = database_bytes(&database);
         let trace_bytes = after["rovlab_trace_bytes{form=\"stored\"}"]
             - before["rovlab_trace_bytes{form=\"stored\"}"];
@@ -206,4 +217,28 @@ fn database_bytes(database: &std::path::Path) -> u64 {
     let mut wal = database.as_os_str().to_owned();
     wal.push("-wal");
     size(database.to_path_buf()) + size(wal.into())
+}
+
+/// A fresh database `rovlab_bench_throughput` on the PostgreSQL `server`, its settings printed.
+async fn fresh_postgres(server: &str) -> std::path::PathBuf {
+    let admin = sqlx::PgPool::connect(server).await.unwrap();
+    for sql in [
+        "DROP DATABASE IF EXISTS rovlab_bench_throughput",
+        "CREATE DATABASE rovlab_bench_throughput",
+    ] {
+        sqlx::query(sql).execute(&admin).await.unwrap();
+    }
+    let settings: (String, String, String) = sqlx::query_as(
+        "SELECT current_setting('server_version'), current_setting('fsync'), \
+         current_setting('synchronous_commit')",
+    )
+    .fetch_one(&admin)
+    .await
+    .unwrap();
+    println!(
+        "on PostgreSQL {} (fsync {}, synchronous_commit {})",
+        settings.0, settings.1, settings.2
+    );
+    let base = server.rsplit_once('/').unwrap().0;
+    format!("{base}/rovlab_bench_throughput").into()
 }
