@@ -385,6 +385,65 @@ fn sample_agrees_with_the_derivatives() {
 }
 
 #[test]
+fn a_sample_near_any_hint_is_the_searched_sample_bit_for_bit() {
+    let trajectory = mixed_waypoints().build().unwrap();
+    let knots = trajectory.knot_times().to_vec();
+    let mut times: Vec<f64> = (0..=1300).map(|step| step as f64 * 0.01 - 0.5).collect();
+    // Exactly on every knot, just either side of it, and the times outside the knots.
+    for &knot in &knots {
+        times.extend([knot, knot.next_down(), knot.next_up()]);
+    }
+    times.extend([f64::NAN, f64::INFINITY, f64::NEG_INFINITY]);
+    let same = |a: &ReferenceSample, b: &ReferenceSample| {
+        let bits = |s: &ReferenceSample| {
+            [s.position, s.velocity, s.acceleration].map(|v| v.map(f64::to_bits))
+        };
+        bits(a) == bits(b)
+    };
+    // In order (as a run samples), and from every hint, including ones past the last segment.
+    let mut running = 0;
+    for &time in &times {
+        let expected = trajectory.sample(time);
+        assert!(
+            same(&trajectory.sample_near(time, &mut running), &expected),
+            "t = {time}"
+        );
+        for start in 0..knots.len() + 2 {
+            let mut hint = start;
+            let near = trajectory.sample_near(time, &mut hint);
+            assert!(same(&near, &expected), "t = {time}, hint {start}");
+        }
+    }
+}
+
+/// The AVX copy of the Horner sums is the baseline's bit for bit (the run takes it where the CPU
+/// has AVX; the baseline build is what other machines run).
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn the_avx_horner_sums_are_the_baseline_ones_bit_for_bit() {
+    use super::piecewise::{horner, horner_avx};
+    if !std::arch::is_x86_feature_detected!("avx") {
+        return;
+    }
+    let trajectory = mixed_waypoints().build().unwrap();
+    let bits =
+        |s: &ReferenceSample| [s.position, s.velocity, s.acceleration].map(|v| v.map(f64::to_bits));
+    for (segment, coefficients) in trajectory.segments.iter().enumerate() {
+        let inverse = trajectory.inverse_durations[segment];
+        for step in 0..=1000 {
+            let tau = step as f64 / 1000.0 + 1e-4 * segment as f64;
+            // SAFETY: the CPU has AVX, checked above.
+            let avx = unsafe { horner_avx(coefficients, tau, inverse) };
+            assert_eq!(
+                bits(&avx),
+                bits(&horner(coefficients, tau, inverse)),
+                "segment {segment}, τ {tau}"
+            );
+        }
+    }
+}
+
+#[test]
 fn waypoints_too_close_together_are_rejected_not_turned_into_nan() {
     let pair_apart = |gap: f64| MinimumSnapSpec {
         waypoints: vec![
