@@ -198,8 +198,10 @@ impl Service {
     /// Ready: accepting, and the storage takes writes (see [`Self::check_storage`]).
     pub async fn ready(&self) -> Result<(), ServiceError> {
         self.check_accepting()?;
-        self.inner.store.ping().await?;
+        // The file first: with the file deleted, a ping that opens a new connection fails with
+        // SQLite's bare "unable to open database file" instead of naming what happened.
         self.check_storage()?;
+        self.inner.store.ping().await?;
         let health = self.inner.store.health();
         if let Some(cause) = health.fault_within(crate::storage::FAULT_MEMORY) {
             return Err(ServiceError::storage(cause));

@@ -45,7 +45,13 @@ async fn an_api_only_replica_serves_and_streams_a_run_another_node_executes() {
         config.worker_name = Some("node-b".into());
     })
     .await;
-    let id = api.submit(&slow_run()).await;
+    // Long enough that a replica following the stored state (once a second, on SQLite) sees
+    // the run running several times: 600 000 steps on the BlueROV2 Heavy (eight thrusters and
+    // their allocation, some six times the Kaxan's cost per step; ~7 s in the test profile).
+    let mut run = slow_run();
+    run["vehicle"] = json!("bluerov2_heavy");
+    run["overrides"]["simulation"]["duration_s"] = json!(60.0);
+    let id = api.submit(&run).await;
     let events = events_until_end(&api, &id).await;
     let progress: Vec<f64> = events
         .iter()
