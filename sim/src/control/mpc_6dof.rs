@@ -11,7 +11,7 @@
 //! limits. The QP is therefore unconstrained, as the paper's: its gain is built once per model
 //! (one Cholesky factorisation) and reused at every sample until the model changes.
 
-use nalgebra::{DMatrix, DVector, SMatrix, Vector4};
+use nalgebra::{DMatrix, DVector, Vector4};
 use serde::{Deserialize, Serialize};
 
 use crate::control::linear_model_6dof::{
@@ -20,6 +20,7 @@ use crate::control::linear_model_6dof::{
 use crate::control::mpc::{
     MpcSettings, MpcStats, PredictionModel, ReferencePreview, StateEstimator, steps_per_sample,
 };
+use crate::control::qp::condensed_prediction;
 use crate::control::{
     ControlInput, Controller, ControllerContext, ControllerReport, PayloadChange,
 };
@@ -136,32 +137,8 @@ impl FullQp {
         let (p, c) = (settings.prediction_horizon, settings.control_horizon);
         let (n, m) = (STATES, INPUTS);
         let (output_weights, rate_weights) = weights(settings);
-        let mut state = DMatrix::zeros(n * p, n);
-        let mut last_input = DMatrix::zeros(n * p, m);
-        let mut moves_matrix = DMatrix::zeros(n * p, m * c);
-        let mut constant = DVector::zeros(n * p);
-        // Γ_i = Σ_{h<i} A^h·B and its constant-input counterpart, by the recursion.
-        let mut gammas: Vec<SMatrix<f64, STATES, INPUTS>> = Vec::with_capacity(p + 1);
-        gammas.push(SMatrix::zeros());
-        let mut power = SMatrix::<f64, STATES, STATES>::identity();
-        let mut gamma_w = StateVector::zeros();
-        for i in 1..=p {
-            let gamma = gammas[i - 1] + power * model.b;
-            gamma_w += power * model.e;
-            power *= model.a;
-            gammas.push(gamma);
-            let row = n * (i - 1);
-            state.view_mut((row, 0), (n, n)).copy_from(&power);
-            last_input.view_mut((row, 0), (n, m)).copy_from(&gamma);
-            constant.rows_mut(row, n).copy_from(&gamma_w);
-        }
-        for i in 1..=p {
-            for j in 0..c.min(i) {
-                moves_matrix
-                    .view_mut((n * (i - 1), m * j), (n, m))
-                    .copy_from(&gammas[i - j]);
-            }
-        }
+        let (state, last_input, moves_matrix, constant) =
+            condensed_prediction(&model.a, &model.b, &model.e, p, c);
         let gradient_map = DMatrix::from_fn(m * c, n * p, |j, i| {
             output_weights[i % n].powi(2) * moves_matrix[(i, j)]
         });

@@ -16,7 +16,7 @@
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
-use nalgebra::{DMatrix, DVector, Matrix4, Vector4};
+use nalgebra::{DMatrix, DVector, Matrix4, SMatrix, SVector, Vector4};
 
 use crate::control::linear_model::{DiscreteModel, INPUTS, STATES, StateVector};
 
@@ -40,34 +40,8 @@ pub struct Prediction {
 impl Prediction {
     /// Eqs. (31)-(33): block row i (1-based) is y(k+i); block (i, j) of S_u is Σ_{h<i−j} A^h·B.
     pub fn new(model: &DiscreteModel, horizon: usize, moves: usize) -> Self {
-        let (n, m) = (STATES, INPUTS);
-        let mut state = DMatrix::zeros(n * horizon, n);
-        let mut last_input = DMatrix::zeros(n * horizon, m);
-        let mut moves_matrix = DMatrix::zeros(n * horizon, m * moves);
-        let mut constant = DVector::zeros(n * horizon);
-        // Γ_i = Σ_{h<i} A^h·B and its constant-input counterpart, built by the recursion.
-        let mut gammas: Vec<nalgebra::SMatrix<f64, STATES, INPUTS>> =
-            Vec::with_capacity(horizon + 1);
-        gammas.push(nalgebra::SMatrix::zeros());
-        let mut power = nalgebra::SMatrix::<f64, STATES, STATES>::identity();
-        let mut gamma_w = StateVector::zeros();
-        for i in 1..=horizon {
-            let gamma = gammas[i - 1] + power * model.b;
-            gamma_w += power * model.e;
-            power *= model.a;
-            gammas.push(gamma);
-            let row = n * (i - 1);
-            state.view_mut((row, 0), (n, n)).copy_from(&power);
-            last_input.view_mut((row, 0), (n, m)).copy_from(&gamma);
-            constant.rows_mut(row, n).copy_from(&gamma_w);
-        }
-        for i in 1..=horizon {
-            for j in 0..moves.min(i) {
-                moves_matrix
-                    .view_mut((n * (i - 1), m * j), (n, m))
-                    .copy_from(&gammas[i - j]);
-            }
-        }
+        let (state, last_input, moves_matrix, constant) =
+            condensed_prediction(&model.a, &model.b, &model.e, horizon, moves);
         Self {
             horizon,
             moves,
@@ -90,6 +64,47 @@ impl Prediction {
             + &self.moves_matrix * moves
             + &self.constant
     }
+}
+
+/// The stacked matrices of the condensed prediction (32)-(33) of any model x⁺ = A·x + B·u + E
+/// with C_d = I and w ≡ 1, over `horizon` steps with `moves` moves: (S_x, S_u,1, S_u, H_w·1).
+/// Block row i (1-based) is x(k+i); block (i, j) of S_u is Γ_{i−j} = Σ_{h<i−j} A^h·B. Shared by
+/// the 4-DOF MPC ([`Prediction`]) and the 12-state one (`mpc_6dof`).
+pub fn condensed_prediction<const N: usize, const M: usize>(
+    a: &SMatrix<f64, N, N>,
+    b: &SMatrix<f64, N, M>,
+    e: &SVector<f64, N>,
+    horizon: usize,
+    moves: usize,
+) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>, DVector<f64>) {
+    let (n, m) = (N, M);
+    let mut state = DMatrix::zeros(n * horizon, n);
+    let mut last_input = DMatrix::zeros(n * horizon, m);
+    let mut moves_matrix = DMatrix::zeros(n * horizon, m * moves);
+    let mut constant = DVector::zeros(n * horizon);
+    // Γ_i = Σ_{h<i} A^h·B and its constant-input counterpart, built by the recursion.
+    let mut gammas: Vec<SMatrix<f64, N, M>> = Vec::with_capacity(horizon + 1);
+    gammas.push(SMatrix::zeros());
+    let mut power = SMatrix::<f64, N, N>::identity();
+    let mut gamma_w = SVector::<f64, N>::zeros();
+    for i in 1..=horizon {
+        let gamma = gammas[i - 1] + power * b;
+        gamma_w += power * e;
+        power *= a;
+        gammas.push(gamma);
+        let row = n * (i - 1);
+        state.view_mut((row, 0), (n, n)).copy_from(&power);
+        last_input.view_mut((row, 0), (n, m)).copy_from(&gamma);
+        constant.rows_mut(row, n).copy_from(&gamma_w);
+    }
+    for i in 1..=horizon {
+        for j in 0..moves.min(i) {
+            moves_matrix
+                .view_mut((n * (i - 1), m * j), (n, m))
+                .copy_from(&gammas[i - j]);
+        }
+    }
+    (state, last_input, moves_matrix, constant)
 }
 
 /// Weights and constraints of the QP.
