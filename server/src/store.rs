@@ -641,7 +641,18 @@ impl SqliteStore {
         experiment_id: &str,
         names: &[&str],
     ) -> DbResult<Vec<(String, MetricRow)>> {
-        let rows = experiment_metrics_query("", experiment_id, &["si", "paper"], names)
+        self.metrics_in_units(experiment_id, &["si", "paper"], names)
+            .await
+    }
+
+    /// The named metrics in `units` of every run of an experiment, in one query.
+    async fn metrics_in_units(
+        &self,
+        experiment_id: &str,
+        units: &[&str],
+        names: &[&str],
+    ) -> DbResult<Vec<(String, MetricRow)>> {
+        let rows = experiment_metrics_query("", experiment_id, units, names)
             .build()
             .fetch_all(&self.reader)
             .await?;
@@ -715,13 +726,7 @@ impl SqliteStore {
         } else {
             &["si"]
         };
-        let rows = experiment_metrics_query("", experiment_id, units, &names)
-            .build()
-            .fetch_all(&self.reader)
-            .await?;
-        rows.iter()
-            .map(|row| Ok((row.try_get("run_id")?, metric_from_row(row)?)))
-            .collect()
+        self.metrics_in_units(experiment_id, units, &names).await
     }
 
     /// The named metrics of every run of an experiment, by run id, in one query: SI values, and

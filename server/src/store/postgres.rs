@@ -370,17 +370,8 @@ impl PgStore {
         names: &[&str],
     ) -> DbResult<Vec<(String, MetricRow)>> {
         let names: Vec<String> = names.iter().map(|name| name.to_string()).collect();
-        let rows = sqlx::query(
-            "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
-             WHERE r.experiment_id = $1 AND m.name = ANY($2)",
-        )
-        .bind(experiment_id)
-        .bind(names)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|row| Ok((row.try_get("run_id")?, metric_from_row(row)?)))
-            .collect()
+        self.experiment_metric_values(experiment_id, &names, true)
+            .await
     }
 
     pub async fn experiment_base_scenario(&self, id: &str) -> DbResult<Option<String>> {
