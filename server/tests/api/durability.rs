@@ -224,7 +224,9 @@ async fn a_run_taken_ahead_keeps_its_lease_while_the_run_before_it_simulates() {
     // it never ran (the run ends failed after max_attempts, or done with attempts > 1).
     let app = spawn_app_with(|config| {
         config.workers = 1;
-        config.lease_seconds = 0.3;
+        // Renewed every 0.2 s: a renewal delayed by load (0.3 s failed once at load ~9) has twice
+        // the headroom, and a slow run (2 M steps, ~1.4 s) still outlasts the lease.
+        config.lease_seconds = 0.6;
         config.reap_interval_seconds = 0.05;
     })
     .await;
