@@ -698,18 +698,25 @@ impl SqliteStore {
         experiment_id: &str,
         with_whole: bool,
     ) -> DbResult<Vec<MetricColumnRun>> {
-        let rows = sqlx::query(
-            "SELECT id, label, controller, status, tags_json, seed, \
-               CASE WHEN ? THEN scenario_patch_json END AS scenario_patch_json, \
-               CASE WHEN scenario_patch_json IS NULL AND ? THEN scenario_json END AS whole_scenario \
-             FROM runs WHERE experiment_id = ? ORDER BY position, seq",
-        )
-        .bind(with_whole)
-        .bind(with_whole)
-        .bind(experiment_id)
-        .fetch_all(&self.reader)
-        .await?;
+        let rows = sqlx::query(metric_column_runs_sql(with_whole))
+            .bind(experiment_id)
+            .fetch_all(&self.reader)
+            .await?;
         rows.iter().map(metric_column_run).collect()
+    }
+
+    /// SQLite's plan for [`SqliteStore::metric_column_runs`] (for the query-plan test).
+    pub async fn metric_column_runs_plan(
+        &self,
+        experiment_id: &str,
+        with_whole: bool,
+    ) -> DbResult<Vec<String>> {
+        let sql = format!("EXPLAIN QUERY PLAN {}", metric_column_runs_sql(with_whole));
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(experiment_id)
+            .fetch_all(&self.reader)
+            .await?;
+        rows.iter().map(|row| row.try_get("detail")).collect()
     }
 
     /// The named metrics of every run of an experiment, SI and with `with_paper` paper units too:
@@ -956,11 +963,29 @@ pub(crate) async fn insert_trace(
     Ok(())
 }
 
+/// The runs of an experiment for its metric columns, in position order. Without the scenarios
+/// every column is in `runs_by_experiment_columns`, so no run row is read (a run's whole stored
+/// scenario makes its row ~3 kB: 10 000 of them did not fit a reader's page cache).
+fn metric_column_runs_sql(with_whole: bool) -> &'static str {
+    if with_whole {
+        "SELECT id, label, controller, status, tags_json, seed, scenario_patch_json, \
+           CASE WHEN scenario_patch_json IS NULL THEN scenario_json END AS whole_scenario \
+         FROM runs WHERE experiment_id = ? ORDER BY position, seq"
+    } else {
+        "SELECT id, label, controller, status, tags_json, seed, \
+           NULL AS scenario_patch_json, NULL AS whole_scenario \
+         FROM runs WHERE experiment_id = ? ORDER BY position, seq"
+    }
+}
+
 /// The named metrics (both unit systems) of an experiment's runs, after `prefix` (empty, or
 /// `EXPLAIN QUERY PLAN `). `CROSS JOIN` keeps `runs` the outer loop (SQLite's documented way to
-/// fix the join order): left to itself the planner walked `metrics_by_name` over every run in the
+/// fix the join order): left to itself the planner walked every run's metric of that name in the
 /// database and looked each one's experiment up, 1.7 s instead of 55 ms for 10 000 runs of an
-/// experiment among 100 000. Both units are named so every lookup is a whole primary key.
+/// experiment among 100 000. The runs come from `runs_by_experiment_columns` (their ids are in
+/// it: no run row is read) and each metric from `metrics_by_name_run`, a whole key per lookup
+/// (both units are named): one metric of the experiment's runs is side by side there, where the
+/// primary key has a leaf page per run.
 fn experiment_metrics_query(
     prefix: &str,
     experiment_id: &str,
@@ -968,7 +993,8 @@ fn experiment_metrics_query(
     names: &[&str],
 ) -> QueryBuilder<Sqlite> {
     let mut query = QueryBuilder::<Sqlite>::new(format!(
-        "{prefix}SELECT m.run_id, m.units, m.name, m.value FROM runs r CROSS JOIN metrics m \
+        "{prefix}SELECT m.run_id, m.units, m.name, m.value FROM runs r \
+         CROSS JOIN metrics m INDEXED BY metrics_by_name_run \
          ON m.run_id = r.id WHERE r.experiment_id = "
     ));
     query

@@ -122,6 +122,25 @@ impl Store {
         }
     }
 
+    /// SQLite's plan for the runs of an experiment's metric columns (for the query-plan test);
+    /// an error on PostgreSQL.
+    pub async fn metric_column_runs_plan(
+        &self,
+        experiment_id: &str,
+        with_whole: bool,
+    ) -> DbResult<Vec<String>> {
+        match self {
+            Store::Sqlite(store) => {
+                store
+                    .metric_column_runs_plan(experiment_id, with_whole)
+                    .await
+            }
+            Store::Postgres(_) => Err(sqlx::Error::Protocol(
+                "query plans are reported for SQLite only".into(),
+            )),
+        }
+    }
+
     /// SQLite's plan for [`Store::list_runs`] with `filter` (for the query-plan test); an
     /// error on PostgreSQL, whose planner is checked by its own statistics.
     pub async fn list_runs_plan(&self, filter: &RunFilter) -> DbResult<Vec<String>> {

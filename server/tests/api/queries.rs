@@ -105,8 +105,9 @@ async fn every_list_filter_searches_an_index() {
         );
     }
 
-    // Metric columns of an experiment: its runs by the experiment index, then each run's
-    // metrics by primary key (not every run's metric of that name, looked up by run).
+    // Metric columns of an experiment: its runs' ids from the experiment index, then each run's
+    // metrics by name and run (not every run's metric of that name, looked up by run); no table
+    // row is read.
     let plan = store
         .experiment_metrics_plan(
             &fixture.large_experiment_id,
@@ -116,19 +117,37 @@ async fn every_list_filter_searches_an_index() {
         .unwrap();
     let text = plan.join("; ");
     assert!(
-        plan.first()
-            .is_some_and(|step| step.starts_with("SEARCH r USING INDEX runs_by_experiment")),
-        "metric columns: runs of the experiment first: {text}"
+        plan.first().is_some_and(
+            |step| step.starts_with("SEARCH r USING COVERING INDEX runs_by_experiment_columns")
+        ),
+        "metric columns: runs of the experiment first, from the index alone: {text}"
     );
     assert!(
-        plan.iter()
-            .any(|step| step
-                .starts_with("SEARCH m USING PRIMARY KEY (run_id=? AND units=? AND name=?)")),
-        "metric columns: each metric by primary key: {text}"
+        plan.iter().any(|step| step.starts_with(
+            "SEARCH m USING COVERING INDEX metrics_by_name_run (name=? AND units=? AND run_id=?)"
+        )),
+        "metric columns: each metric by its whole key: {text}"
     );
-    assert!(
-        !plan.iter().any(|step| step.contains("metrics_by_name")),
-        "metric columns: not through every run's metric of that name: {text}"
+    assert_eq!(plan.len(), 2, "metric columns: no other step: {text}");
+    // The runs' own columns come from the index too (no run row with its scenario is read),
+    // in position order without a sort; with the scenarios (drawn parameters) the rows are read.
+    let runs = store
+        .metric_column_runs_plan(&fixture.large_experiment_id, false)
+        .await
+        .unwrap();
+    assert_eq!(
+        runs,
+        ["SEARCH runs USING COVERING INDEX runs_by_experiment_columns (experiment_id=?)"],
+        "metric column runs"
+    );
+    let whole = store
+        .metric_column_runs_plan(&fixture.large_experiment_id, true)
+        .await
+        .unwrap();
+    assert_eq!(
+        whole,
+        ["SEARCH runs USING INDEX runs_by_experiment_columns (experiment_id=?)"],
+        "metric column runs with their scenarios"
     );
 
     // The fixture is what its spec says.
