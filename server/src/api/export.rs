@@ -8,7 +8,7 @@ use std::fmt::Write as _;
 use axum::extract::State;
 use axum::http::{HeaderValue, header};
 use axum::response::{IntoResponse, Response};
-use axum::{Json, Router, routing::get};
+use axum::{Router, routing::get};
 use serde::{Deserialize, Serialize};
 
 use rovlab_sim::experiment::table::Units;
@@ -97,6 +97,7 @@ pub struct MetricRowJson {
 }
 
 /// The named metrics of every run of an experiment, one row per run in the experiment's order.
+/// The answer's schema; [`super::metric_json`] writes the same bytes straight from the columns.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct MetricColumnsJson {
     experiment_id: String,
@@ -135,17 +136,27 @@ impl From<MetricColumns> for MetricColumnsJson {
     }
 }
 
-fn csv_field(text: &str) -> String {
+/// Appends `text` as a CSV field: quoted (quotes doubled) when it holds a separator or a quote.
+fn push_csv_field(out: &mut String, text: &str) {
     if text.contains([',', '"', '\n', '\r']) {
-        format!("\"{}\"", text.replace('"', "\"\""))
+        out.push('"');
+        out.push_str(&text.replace('"', "\"\""));
+        out.push('"');
     } else {
-        text.to_string()
+        out.push_str(text);
+    }
+}
+
+/// Appends a cell: the value's shortest round-trip decimal, nothing for a null.
+fn push_cell(out: &mut String, value: Option<impl std::fmt::Display>) {
+    if let Some(value) = value {
+        let _ = write!(out, "{value}");
     }
 }
 
 /// CSV with full precision (shortest round-trip decimal): `id,label,controller,status,tags`,
 /// then `seed` and the label's parameters when present, then the metrics. Tags are joined by
-/// `;`; empty cells are nulls.
+/// `;`; empty cells are nulls. Written cell by cell into one buffer.
 pub fn metrics_csv(columns: &MetricColumns) -> String {
     let parameters = columns.parameter_columns();
     let seed = columns.has_seed();
@@ -155,24 +166,45 @@ pub fn metrics_csv(columns: &MetricColumns) -> String {
     }
     header.extend(parameters.iter().map(|(name, _)| name.as_str()));
     header.extend(columns.names.iter().map(String::as_str));
-    let header: Vec<String> = header.into_iter().map(csv_field).collect();
     let mut out = String::with_capacity(64 + columns.rows.len() * 128);
-    let _ = writeln!(out, "{}", header.join(","));
-    let cell = |value: Option<f64>| value.map_or(String::new(), |v| v.to_string());
-    for (i, row) in columns.rows.iter().enumerate() {
-        let mut cells = vec![
-            csv_field(&row.id),
-            csv_field(&row.label),
-            csv_field(&row.controller),
-            row.status.as_str().to_string(),
-            csv_field(&row.tags.join(";")),
-        ];
-        if seed {
-            cells.push(row.seed.map_or(String::new(), |s| s.to_string()));
+    for (i, name) in header.into_iter().enumerate() {
+        if i > 0 {
+            out.push(',');
         }
-        cells.extend(parameters.iter().map(|(_, values)| cell(values[i])));
-        cells.extend(row.values.iter().map(|&v| cell(v)));
-        let _ = writeln!(out, "{}", cells.join(","));
+        push_csv_field(&mut out, name);
+    }
+    out.push('\n');
+    let mut tags = String::new();
+    for (i, row) in columns.rows.iter().enumerate() {
+        push_csv_field(&mut out, &row.id);
+        out.push(',');
+        push_csv_field(&mut out, &row.label);
+        out.push(',');
+        push_csv_field(&mut out, &row.controller);
+        out.push(',');
+        out.push_str(row.status.as_str());
+        out.push(',');
+        tags.clear();
+        for (k, tag) in row.tags.iter().enumerate() {
+            if k > 0 {
+                tags.push(';');
+            }
+            tags.push_str(tag);
+        }
+        push_csv_field(&mut out, &tags);
+        if seed {
+            out.push(',');
+            push_cell(&mut out, row.seed);
+        }
+        for (_, values) in &parameters {
+            out.push(',');
+            push_cell(&mut out, values[i]);
+        }
+        for &value in &row.values {
+            out.push(',');
+            push_cell(&mut out, value);
+        }
+        out.push('\n');
     }
     out
 }
@@ -228,6 +260,53 @@ pub async fn experiment_metrics(
             let bytes = export::encode(&export::metrics_batch(&columns)?, format)?;
             binary_response(bytes, format, &format!("{id}-metrics"))
         }
-        _ => Json(MetricColumnsJson::from(columns)).into_response(),
+        _ => (
+            [(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/json"),
+            )],
+            super::metric_json::metrics_json(&columns),
+        )
+            .into_response(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::metric_columns::MetricRunRow;
+
+    #[test]
+    fn csv_cells_are_quoted_where_needed_and_empty_for_nulls() {
+        let row = |id: &str, label: &str, seed, values| MetricRunRow {
+            id: id.into(),
+            label: label.into(),
+            controller: "PID".into(),
+            status: RunStatus::Failed,
+            tags: vec!["a,b".into(), "c".into()],
+            seed,
+            drawn: vec![],
+            values,
+        };
+        let columns = MetricColumns {
+            experiment_id: "e".into(),
+            units: Units::Si,
+            names: vec!["rmse_z".into(), "iae\"x".into()],
+            rows: vec![
+                row("r1", "k=0.1 m=2", Some(u64::MAX), vec![Some(1e-7), None]),
+                row(
+                    "r\"2",
+                    "m=2.5e3 plain",
+                    None,
+                    vec![Some(0.1 + 0.2), Some(-2.0)],
+                ),
+            ],
+        };
+        assert_eq!(
+            metrics_csv(&columns),
+            "id,label,controller,status,tags,seed,k,m,rmse_z,\"iae\"\"x\"\n\
+             r1,k=0.1 m=2,PID,failed,\"a,b;c\",18446744073709551615,0.1,2,0.0000001,\n\
+             \"r\"\"2\",m=2.5e3 plain,PID,failed,\"a,b;c\",,,2500,0.30000000000000004,-2\n"
+        );
+    }
 }

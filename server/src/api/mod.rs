@@ -11,6 +11,7 @@ pub mod figures;
 pub mod grpc;
 mod grpc_edits;
 mod grpc_export;
+mod metric_json;
 pub mod rate_limit;
 pub mod rest;
 pub mod sampled_figures;

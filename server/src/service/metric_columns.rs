@@ -57,14 +57,18 @@ pub fn known_metric_names() -> BTreeSet<String> {
 
 /// The numeric `name=value` words of a run label (a sweep point "a.b=1 c=2", a Monte Carlo draw).
 pub fn label_parameters(label: &str) -> Vec<(String, f64)> {
-    label
-        .split_whitespace()
-        .filter_map(|word| {
-            let (name, value) = word.split_once('=')?;
-            let value: f64 = value.parse().ok()?;
-            (!name.is_empty()).then(|| (name.to_string(), value))
-        })
+    label_parameter_words(label)
+        .map(|(name, value)| (name.to_string(), value))
         .collect()
+}
+
+/// [`label_parameters`] borrowed from the label.
+pub fn label_parameter_words(label: &str) -> impl Iterator<Item = (&str, f64)> {
+    label.split_whitespace().filter_map(|word| {
+        let (name, value) = word.split_once('=')?;
+        let value: f64 = value.parse().ok()?;
+        (!name.is_empty()).then_some((name, value))
+    })
 }
 
 impl MetricRunRow {
