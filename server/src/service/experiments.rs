@@ -241,7 +241,7 @@ impl Service {
             return Err(ServiceError::invalid("columns", "only with paired=true"));
         }
         let scope = experiment_id.clone();
-        let runs: Vec<RunRecord> = match (experiment_id, request.run_ids.is_empty()) {
+        let runs: Vec<ComparedRun> = match (experiment_id, request.run_ids.is_empty()) {
             (Some(_), false) => {
                 return Err(ServiceError::invalid(
                     "runs",
@@ -251,7 +251,21 @@ impl Service {
             (None, true) => return Err(ServiceError::invalid("runs", "give at least one run id")),
             (Some(id), true) => {
                 self.experiment_record(&id).await?;
-                self.inner.store.runs_of_experiment(&id).await?
+                // From the experiment's index alone: no run row (with its scenario) is read.
+                let mut runs = Vec::new();
+                for run in self.inner.store.metric_column_runs(&id, false).await? {
+                    let status = run.status.parse().map_err(|_| {
+                        ServiceError::Internal(format!("a run has the status {:?}", run.status))
+                    })?;
+                    runs.push(ComparedRun {
+                        id: run.id,
+                        label: run.label,
+                        name: String::new(),
+                        controller: run.controller,
+                        status,
+                    });
+                }
+                runs
             }
             (None, false) => {
                 if request.run_ids.len() > MAX_COMPARED_RUNS {
@@ -265,7 +279,7 @@ impl Service {
                     let run = self.inner.store.get_run(id).await?.ok_or_else(|| {
                         ServiceError::invalid(format!("runs[{i}]"), format!("no run has id {id:?}"))
                     })?;
-                    runs.push(run);
+                    runs.push(ComparedRun::from(run));
                 }
                 runs
             }
@@ -342,6 +356,28 @@ impl Service {
                 m
             })
             .collect())
+    }
+}
+
+/// What a comparison reads of a run: its id, what heads its column, and whether it ended.
+struct ComparedRun {
+    id: String,
+    label: String,
+    /// Empty for an experiment's runs, headed by their label.
+    name: String,
+    controller: String,
+    status: RunStatus,
+}
+
+impl From<RunRecord> for ComparedRun {
+    fn from(run: RunRecord) -> Self {
+        ComparedRun {
+            id: run.id,
+            label: run.label,
+            name: run.name,
+            controller: run.controller,
+            status: run.status,
+        }
     }
 }
 
