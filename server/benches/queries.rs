@@ -7,7 +7,9 @@
 //! 2. the table of an experiment of 10 000 runs (target ≤ 1 s);
 //! 3. its metric columns `?names=rmse_z,rms_thrust_rate_4`, JSON and CSV (target ≤ 200 ms).
 //!
-//! `ROVLAB_BENCH_RUNS` changes the number of runs (default 100 000).
+//! `ROVLAB_BENCH_RUNS` changes the number of runs (default 100 000). `ROVLAB_BENCH_DB=<path>`
+//! writes the fixture database there and keeps it (for `sqlite3`, `EXPLAIN QUERY PLAN`); a file
+//! already there is used as it is, without inserting the fixture again.
 
 use std::time::{Duration, Instant};
 
@@ -105,7 +107,11 @@ async fn bench() {
         .and_then(|n| n.parse().ok())
         .unwrap_or(100_000);
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("queries.db");
+    let kept = std::env::var_os("ROVLAB_BENCH_DB").map(std::path::PathBuf::from);
+    let path = kept
+        .clone()
+        .unwrap_or_else(|| dir.path().join("queries.db"));
+    let reused = kept.is_some() && path.exists();
     let store = Store::open(&path, 1).await.unwrap();
     let started = Instant::now();
     let spec = FixtureSpec {
@@ -113,11 +119,16 @@ async fn bench() {
         large_experiment_runs: 10_000.min(runs),
         ..FixtureSpec::default()
     };
-    let fixture = insert_fixture(&store, &spec).await.unwrap();
+    let fixture = if reused {
+        rovlab_server::fixtures::Fixture::ids()
+    } else {
+        insert_fixture(&store, &spec).await.unwrap()
+    };
     store.close().await;
     let size = std::fs::metadata(&path).map_or(0, |m| m.len());
     println!(
-        "fixture: {runs} runs inserted in {:.1} s ({:.0} MB database)",
+        "fixture: {runs} runs {} in {:.1} s ({:.0} MB database)",
+        if reused { "reused" } else { "inserted" },
         started.elapsed().as_secs_f64(),
         size as f64 / 1e6
     );

@@ -40,6 +40,18 @@ pub struct Fixture {
     pub common_tag: String,
 }
 
+impl Fixture {
+    /// The ids of every fixture (its spec changes only how many runs there are).
+    pub fn ids() -> Fixture {
+        Fixture {
+            large_experiment_id: "exp-fixture-large".into(),
+            small_experiment_id: "exp-fixture-small-0".into(),
+            rare_tag: "rare".into(),
+            common_tag: "fixture".into(),
+        }
+    }
+}
+
 const RUNS_PER_TRANSACTION: usize = 2_000;
 const ROWS_PER_INSERT: usize = 400;
 
@@ -91,12 +103,7 @@ pub async fn insert_fixture(store: &Store, spec: &FixtureSpec) -> anyhow::Result
                 .map(|name| ("paper", name.clone())),
         )
         .collect();
-    let fixture = Fixture {
-        large_experiment_id: "exp-fixture-large".into(),
-        small_experiment_id: "exp-fixture-small-0".into(),
-        rare_tag: "rare".into(),
-        common_tag: "fixture".into(),
-    };
+    let fixture = Fixture::ids();
     // Bulk rows through SQLite's writer: the query benchmark and plan test are about SQLite.
     let Store::Sqlite(store) = store else {
         anyhow::bail!("query fixtures are written to a SQLite store");
