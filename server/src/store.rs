@@ -737,7 +737,11 @@ impl SqliteStore {
     }
 
     /// The named metrics of every run of an experiment, by run id, in one query: SI values, and
-    /// the paper-unit ones too with `with_paper` (each a primary-key lookup).
+    /// the paper-unit ones too with `with_paper` (each a primary-key lookup). The runs are the
+    /// outer loop (`CROSS JOIN`), and a run's metrics are read by primary key (`NOT INDEXED`),
+    /// where all of them are side by side: left to itself the planner walked
+    /// `metrics_by_name_run` over every run in the database (the 26 names of a table, 100 000
+    /// runs) and looked each one's experiment up: 1.7 s of CPU instead of 0.27 s in `sqlite3`.
     pub async fn metrics_of_experiment(
         &self,
         experiment_id: &str,
@@ -750,7 +754,8 @@ impl SqliteStore {
             r#"["si"]"#
         };
         let rows = sqlx::query(
-            "SELECT m.run_id, m.units, m.name, m.value FROM runs r JOIN metrics m ON m.run_id = r.id \
+            "SELECT m.run_id, m.units, m.name, m.value FROM runs r \
+             CROSS JOIN metrics m NOT INDEXED ON m.run_id = r.id \
              WHERE r.experiment_id = ? AND m.units IN (SELECT value FROM json_each(?)) \
                AND m.name IN (SELECT value FROM json_each(?))",
         )
