@@ -5,7 +5,12 @@
 //! 8 REST clients submit paper-PID runs back to back; the clock runs from the first submission
 //! until the last run is stored done. Prints runs/s end to end, the submit latency over the whole
 //! window (the workers simulating meanwhile), the worker time per run split into claim, simulate,
-//! encode and store (from `rovlab_run_phase_seconds_total`), and the database's bytes per run.
+//! encode and store (from `rovlab_run_phase_seconds_total`), the CPU time per run (user + system
+//! of the whole process, the clients included, and split by thread: simulation threads, SQLite
+//! connection threads, the async runtime, the rest), and the database's bytes per run.
+//!
+//! The clients poll `rovlab_runs{status="done"}` on `/metrics` every [`POLL`] once all runs are
+//! submitted (a running total the store keeps, not a count over the runs).
 //!
 //! `ROVLAB_BENCH_RUNS` (default 2000) sets the runs per retention; `ROVLAB_BENCH_QUICK=1` uses 400.
 //!
@@ -22,6 +27,8 @@ use rovlab_server::config::Config;
 use serde_json::{Value, json};
 
 const CLIENTS: usize = 8;
+/// How often the end of a retention's runs is looked for.
+const POLL: Duration = Duration::from_millis(5);
 const PHASES: [&str; 4] = ["claim", "simulate", "encode", "store"];
 
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
@@ -142,6 +149,7 @@ async fn bench() {
         let body = json!({"preset": "paper", "controller": "pid", "trace": trace});
         let before = bench.metrics().await;
         let done_before = bench.done().await;
+        let cpu_before = thread_cpu();
         let started = Instant::now();
         let mut handles = Vec::new();
         for _ in 0..CLIENTS {
@@ -164,9 +172,10 @@ async fn bench() {
         let submitted_in = started.elapsed();
         let runs = (total / CLIENTS * CLIENTS) as f64;
         while bench.done().await < done_before + runs {
-            tokio::time::sleep(Duration::from_millis(5)).await;
+            tokio::time::sleep(POLL).await;
         }
         let elapsed = started.elapsed();
+        let cpu = thread_cpu();
         let after = bench.metrics().await;
         latencies.sort();
         println!("{name}:");
@@ -193,6 +202,7 @@ async fn bench() {
             "  worker time per run ({workers} workers): {}",
             split.join(", ")
         );
+        println!("  CPU per run: {}", cpu_split(&cpu_before, &cpu, runs));
         if postgres.is_some() {
             continue;
         }
@@ -209,6 +219,66 @@ async fn bench() {
     }
     let _ = stop.send(());
     server.await.unwrap().unwrap();
+}
+
+/// Seconds of CPU (user + system) per kind of thread of this process so far, by
+/// [`thread_kind`]. Threads that have ended are left out: the ones counted here live as long as
+/// the server.
+fn thread_cpu() -> HashMap<&'static str, f64> {
+    // SAFETY: sysconf has no preconditions.
+    let ticks = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    let mut cpu = HashMap::new();
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return cpu;
+    };
+    for task in tasks.flatten() {
+        let Ok(stat) = std::fs::read_to_string(task.path().join("stat")) else {
+            continue;
+        };
+        // `pid (comm) state ...`: utime and stime are the 12th and 13th fields after `)`.
+        let Some((head, rest)) = stat.rsplit_once(')') else {
+            continue;
+        };
+        let comm = head.split_once('(').map_or("", |(_, comm)| comm);
+        let fields: Vec<&str> = rest.split_whitespace().collect();
+        let used: f64 = fields[11..13]
+            .iter()
+            .filter_map(|f| f.parse::<f64>().ok())
+            .sum();
+        *cpu.entry(thread_kind(comm)).or_insert(0.0) += used / ticks;
+    }
+    cpu
+}
+
+/// What a thread of the bench does, from its name.
+fn thread_kind(comm: &str) -> &'static str {
+    if comm.starts_with("rovlab-simulati") {
+        "simulation"
+    } else if comm.starts_with("sqlx-sqlite") {
+        "sqlite"
+    } else if comm.starts_with("tokio-runtime") || comm.starts_with("tokio-rt") {
+        "runtime"
+    } else {
+        "other"
+    }
+}
+
+/// `total X ms (simulation Y, sqlite Z, runtime W, other V)` per run between two [`thread_cpu`]s.
+fn cpu_split(before: &HashMap<&str, f64>, after: &HashMap<&str, f64>, runs: f64) -> String {
+    let per_run = |kind: &str| {
+        (after.get(kind).copied().unwrap_or(0.0) - before.get(kind).copied().unwrap_or(0.0)) / runs
+            * 1e3
+    };
+    let kinds = ["simulation", "sqlite", "runtime", "other"];
+    let total: f64 = kinds.iter().map(|kind| per_run(kind)).sum();
+    let parts: Vec<String> = kinds
+        .iter()
+        .map(|kind| format!("{kind} {:.2}", per_run(kind)))
+        .collect();
+    format!(
+        "{total:.2} ms user+sys, whole process with its clients ({} ms)",
+        parts.join(", ")
+    )
 }
 
 /// Bytes of the database file and its WAL.
