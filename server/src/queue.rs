@@ -2,7 +2,7 @@
 //! return of expired leases to the queue.
 //!
 //! Life of a run: `queued` → (claim) `running` → `done` | `failed` | `cancelled`. A claim is one
-//! `UPDATE ... RETURNING` inside `BEGIN IMMEDIATE`; it sets a fresh claim token and a lease and
+//! `UPDATE ... RETURNING` (a write transaction of its own); it sets a fresh claim token and a lease and
 //! counts an attempt. Every later transition of that run names the token in its `WHERE`, so a
 //! worker whose lease expired (and whose run was claimed again) can neither renew nor store
 //! results: a run's results are written once, by the holder of its current claim, in the same
@@ -15,7 +15,7 @@ use sqlx::Row;
 use crate::clock::{new_id, now_ms};
 use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::store::{
-    DbResult, MetricRow, NewRun, Store, controller_key, insert_trace, trace_retention,
+    DbResult, MetricRow, NewRun, Store, controller_key, push_trace, trace_retention,
 };
 use crate::trace_codec::{self, EncodedTrace};
 
@@ -132,13 +132,16 @@ pub async fn claim_beyond_as(
 ) -> DbResult<Option<Claim>> {
     sqlite_or!(store, pg => pg.claim(lease, keep_queued, worker));
     let token = new_id("claim");
-    let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    // One statement, so one trip to the writer's thread and one implicit write transaction (a
+    // writing statement takes the write lock before it reads, as `BEGIN IMMEDIATE` does). The
+    // attempt's `run_attempts` row is written by the trigger `run_attempts_on_claim`.
     let row = sqlx::query(
         "UPDATE runs SET status = 'running', claim_token = ?, lease_expires_ms = ?, attempts = attempts + 1, \
          started_ms = ?, progress = 0, worker = ? \
          WHERE seq = (SELECT seq FROM runs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
          AND (SELECT COUNT(*) FROM (SELECT 1 FROM runs WHERE status = 'queued' LIMIT ?)) > ? \
-         RETURNING id, attempts, scenario_json, scenario_patch_json, experiment_id, duration_s, keep_trace, trace_decimate",
+         RETURNING id, attempts, scenario_json, scenario_patch_json, duration_s, keep_trace, trace_decimate, \
+         (SELECT base_scenario_json FROM experiments WHERE experiments.id = runs.experiment_id) AS base_scenario_json",
     )
     .bind(&token)
     .bind(lease_end(lease))
@@ -146,31 +149,13 @@ pub async fn claim_beyond_as(
     .bind(worker)
     .bind(keep_queued as i64 + 1)
     .bind(keep_queued as i64)
-    .fetch_optional(&mut *tx)
+    .fetch_optional(store.writer())
     .await?;
     let Some(row) = row else {
-        tx.commit().await?;
         return Ok(None);
     };
-    sqlx::query(
-        "INSERT INTO run_attempts (run_id, attempt, worker, claimed_ms) VALUES (?, ?, ?, ?)",
-    )
-    .bind(row.try_get::<String, _>("id")?)
-    .bind(row.try_get::<i64, _>("attempts")?)
-    .bind(worker)
-    .bind(now_ms())
-    .execute(&mut *tx)
-    .await?;
     let patch: Option<String> = row.try_get("scenario_patch_json")?;
-    let base: Option<String> = match &patch {
-        Some(_) => sqlx::query_scalar("SELECT base_scenario_json FROM experiments WHERE id = ?")
-            .bind(row.try_get::<Option<String>, _>("experiment_id")?)
-            .fetch_optional(&mut *tx)
-            .await?
-            .flatten(),
-        None => None,
-    };
-    tx.commit().await?;
+    let base: Option<String> = row.try_get("base_scenario_json")?;
     let scenario_json = match (patch, base) {
         (Some(patch), Some(base)) => crate::scenario_patch::rebuild(&base, &patch)
             .map_err(|error| sqlx::Error::Decode(error.into()))?,
@@ -338,42 +323,51 @@ async fn write_finished(
     if updated != 1 {
         return Ok(false);
     }
-    // One multi-row INSERT per 200 metrics: the writer connection is shared by every submission.
+    if let Some(mut rows) = result_rows(&claim.run_id, finished) {
+        rows.build().execute(&mut *tx).await?;
+    }
+    Ok(true)
+}
+
+/// The statements that store a run's metrics, trace and series, as one script (one trip to the
+/// writer connection's thread, where a statement each was one trip each); `None` when there is
+/// nothing to store. Multi-row INSERTs: 200 metrics and 100 chunks a statement.
+fn result_rows(run_id: &str, finished: &FinishedRun) -> Option<sqlx::QueryBuilder<sqlx::Sqlite>> {
+    if finished.metrics.is_empty() && finished.trace.is_none() && finished.series.is_empty() {
+        return None;
+    }
+    let mut sql = sqlx::QueryBuilder::<sqlx::Sqlite>::new("");
     for batch in finished.metrics.chunks(200) {
-        let mut insert = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
-            "INSERT INTO metrics (run_id, units, name, value) ",
-        );
-        insert.push_values(batch, |mut row, metric| {
-            row.push_bind(claim.run_id.clone())
+        sql.push("INSERT INTO metrics (run_id, units, name, value) ");
+        sql.push_values(batch, |mut row, metric| {
+            row.push_bind(run_id.to_string())
                 .push_bind(if metric.paper { "paper" } else { "si" })
                 .push_bind(metric.name.clone())
                 .push_bind(metric.value);
         });
-        insert.build().execute(&mut *tx).await?;
+        sql.push(";\n");
     }
     if let Some(trace) = &finished.trace {
-        insert_trace(
-            &mut *tx,
-            &claim.run_id,
+        push_trace(
+            &mut sql,
+            run_id,
             trace,
             trace_codec::ENCODING,
             finished.trace_decimation,
-        )
-        .await?;
+        );
     }
-    for series in &finished.series {
-        sqlx::query(
-            "INSERT INTO run_series (run_id, name, points, time, value) VALUES (?, ?, ?, ?, ?)",
-        )
-        .bind(&claim.run_id)
-        .bind(&series.name)
-        .bind(series.points as i64)
-        .bind(&series.time)
-        .bind(&series.value)
-        .execute(&mut *tx)
-        .await?;
+    if !finished.series.is_empty() {
+        sql.push("INSERT INTO run_series (run_id, name, points, time, value) ");
+        sql.push_values(&finished.series, |mut row, series| {
+            row.push_bind(run_id.to_string())
+                .push_bind(series.name.clone())
+                .push_bind(series.points as i64)
+                .push_bind(series.time.clone())
+                .push_bind(series.value.clone());
+        });
+        sql.push(";\n");
     }
-    Ok(true)
+    Some(sql)
 }
 
 /// Hands a claimed run back to the queue (graceful shutdown): the attempt is not counted, and a
@@ -487,7 +481,6 @@ pub async fn reap_expired_noting(
 /// Runs waiting in the queue.
 pub async fn depth(store: &Store) -> DbResult<i64> {
     sqlite_or!(store, pg => pg.depth());
-    sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE status = 'queued'")
-        .fetch_one(store.writer())
-        .await
+    let mut connection = store.writer().acquire().await?;
+    crate::store::queued_runs(&mut connection).await
 }

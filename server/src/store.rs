@@ -382,6 +382,13 @@ impl SqliteStore {
         runs: &[NewRun],
         options: BatchOptions<'_>,
     ) -> DbResult<InsertOutcome> {
+        if let [run] = runs
+            && is_plain(experiment, run, &options)
+        {
+            return self
+                .insert_plain_run(run, options.client, options.max_queue)
+                .await;
+        }
         let max_queue = options.max_queue;
         let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
         if let Some(replayed) = replayed_experiment(&mut tx, experiment).await? {
@@ -406,9 +413,7 @@ impl SqliteStore {
                 }
             }
         }
-        let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE status = 'queued'")
-            .fetch_one(&mut *tx)
-            .await?;
+        let queued = queued_runs(&mut *tx).await?;
         if queued as usize + runs.len() > max_queue {
             return Ok(InsertOutcome::QueueFull { queued });
         }
@@ -444,36 +449,18 @@ impl SqliteStore {
         }
         for (index, run) in runs.iter().enumerate() {
             let patch = options.scenario_patches.get(index).cloned().flatten();
-            let seq: i64 = sqlx::query_scalar(
-                "INSERT INTO runs (id, experiment_id, position, label, name, tags_json, controller, controller_key, \
-                 scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, created_ms, \
-                 scenario_patch_json, client, keep_trace, trace_decimate, seed) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
+            let sql = format!(
+                "INSERT INTO runs ({RUN_INSERT_COLUMNS}) VALUES ({RUN_INSERT_VALUES}) RETURNING seq"
+            );
+            let insert = sqlx::query_scalar(sqlx::AssertSqlSafe(sql));
+            let seq: i64 = bind_new_run(
+                insert,
+                run,
+                experiment.map(|e| e.id.as_str()),
+                patch,
+                options.client,
+                now,
             )
-            .bind(&run.id)
-            .bind(experiment.map(|e| e.id.as_str()))
-            .bind(run.position)
-            .bind(&run.label)
-            .bind(&run.name)
-            .bind(serde_json::to_string(&run.tags).unwrap_or_else(|_| "[]".into()))
-            .bind(&run.controller)
-            .bind(controller_key(&run.controller))
-            .bind(if patch.is_some() {
-                ""
-            } else {
-                run.scenario_json.as_str()
-            })
-            .bind(&run.scenario_hash)
-            .bind(&run.code_version)
-            .bind(run.duration_s)
-            .bind(&run.idempotency_key)
-            .bind(&run.request_hash)
-            .bind(now)
-            .bind(patch)
-            .bind(options.client)
-            .bind(run.trace.stride().is_some())
-            .bind(run.trace.stride().map_or(1, i64::from))
-            .bind(seed_text(run.seed))
             .fetch_one(&mut *tx)
             .await?;
             for tag in &run.tags {
@@ -486,6 +473,36 @@ impl SqliteStore {
         }
         tx.commit().await?;
         Ok(InsertOutcome::Inserted)
+    }
+
+    /// A lone run without tags, idempotency key, patch or per-client quota (what most
+    /// submissions are): one `INSERT ... SELECT ... WHERE` the queue has room, so one statement and
+    /// one trip to the writer's thread (a writing statement is its own immediate transaction)
+    /// instead of four (`BEGIN IMMEDIATE`, the count, the insert, `COMMIT`). Submissions share the
+    /// writer with the workers' results: the fewer trips, the shorter they queue for it.
+    async fn insert_plain_run(
+        &self,
+        run: &NewRun,
+        client: Option<&str>,
+        max_queue: usize,
+    ) -> DbResult<InsertOutcome> {
+        let sql = format!(
+            "INSERT INTO runs ({RUN_INSERT_COLUMNS}) SELECT {RUN_INSERT_VALUES} \
+             WHERE (SELECT COALESCE(SUM(runs), 0) FROM run_status_counts WHERE status = 'queued') < ?21 \
+             RETURNING seq"
+        );
+        let insert = sqlx::query_scalar(sqlx::AssertSqlSafe(sql));
+        let inserted: Option<i64> = bind_new_run(insert, run, None, None, client, now_ms())
+            .bind(i64::try_from(max_queue).unwrap_or(i64::MAX))
+            .fetch_optional(&self.writer)
+            .await?;
+        if inserted.is_some() {
+            return Ok(InsertOutcome::Inserted);
+        }
+        let mut connection = self.writer.acquire().await?;
+        Ok(InsertOutcome::QueueFull {
+            queued: queued_runs(&mut connection).await?,
+        })
     }
 
     pub async fn get_run(&self, id: &str) -> DbResult<Option<RunRecord>> {
@@ -845,8 +862,10 @@ impl SqliteStore {
     }
 
     /// Runs per status, for `/metrics`.
+    /// Read from the running totals the triggers of migration `20261217030000_running_totals`
+    /// keep, not by counting `runs`: a scrape costs the same at 100 000 runs as at 10.
     pub async fn status_counts(&self) -> DbResult<Vec<(RunStatus, i64)>> {
-        let rows = sqlx::query("SELECT status, COUNT(*) AS n FROM runs GROUP BY status")
+        let rows = sqlx::query("SELECT status, runs AS n FROM run_status_counts")
             .fetch_all(&self.reader)
             .await?;
         let mut counts = Vec::new();
@@ -860,12 +879,80 @@ impl SqliteStore {
     }
 
     /// Bytes stored for traces, for `/metrics`.
+    /// The running totals of `trace_totals` (see [`SqliteStore::status_counts`]).
     pub async fn trace_bytes(&self) -> DbResult<(i64, i64)> {
-        let row = sqlx::query("SELECT COALESCE(SUM(raw_bytes), 0) AS raw, COALESCE(SUM(stored_bytes), 0) AS stored FROM traces")
-            .fetch_one(&self.reader)
-            .await?;
+        let row = sqlx::query(
+            "SELECT raw_bytes AS raw, stored_bytes AS stored FROM trace_totals WHERE id = 1",
+        )
+        .fetch_one(&self.reader)
+        .await?;
         Ok((row.try_get("raw")?, row.try_get("stored")?))
     }
+}
+
+/// Runs waiting in the queue, from the running totals (no count over the queue's index).
+pub(crate) async fn queued_runs(connection: &mut sqlx::SqliteConnection) -> DbResult<i64> {
+    let queued: Option<i64> =
+        sqlx::query_scalar("SELECT runs FROM run_status_counts WHERE status = 'queued'")
+            .fetch_optional(connection)
+            .await?;
+    Ok(queued.unwrap_or(0))
+}
+
+/// The columns a submission inserts into `runs`, bound by [`bind_new_run`] as `?1` to `?20`.
+const RUN_INSERT_COLUMNS: &str = "id, experiment_id, position, label, name, tags_json, controller, \
+     controller_key, scenario_json, scenario_hash, code_version, duration_s, idempotency_key, request_hash, \
+     created_ms, scenario_patch_json, client, keep_trace, trace_decimate, seed";
+const RUN_INSERT_VALUES: &str =
+    "?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19, ?20";
+
+type RunInsert<'q> =
+    sqlx::query::QueryScalar<'q, Sqlite, i64, <Sqlite as sqlx::Database>::Arguments>;
+
+/// Binds [`RUN_INSERT_COLUMNS`] of `run` (its scenario left empty when stored as `patch`).
+fn bind_new_run<'q>(
+    insert: RunInsert<'q>,
+    run: &'q NewRun,
+    experiment_id: Option<&'q str>,
+    patch: Option<String>,
+    client: Option<&'q str>,
+    now: i64,
+) -> RunInsert<'q> {
+    insert
+        .bind(&run.id)
+        .bind(experiment_id)
+        .bind(run.position)
+        .bind(&run.label)
+        .bind(&run.name)
+        .bind(serde_json::to_string(&run.tags).unwrap_or_else(|_| "[]".into()))
+        .bind(&run.controller)
+        .bind(controller_key(&run.controller))
+        .bind(if patch.is_some() {
+            ""
+        } else {
+            run.scenario_json.as_str()
+        })
+        .bind(&run.scenario_hash)
+        .bind(&run.code_version)
+        .bind(run.duration_s)
+        .bind(&run.idempotency_key)
+        .bind(&run.request_hash)
+        .bind(now)
+        .bind(patch)
+        .bind(client)
+        .bind(run.trace.stride().is_some())
+        .bind(run.trace.stride().map_or(1, i64::from))
+        .bind(seed_text(run.seed))
+}
+
+/// Whether `run`, submitted alone, needs none of [`SqliteStore::insert_batch`]'s checks beyond
+/// the queue's room: no experiment, idempotency key, tags, patch or per-client quota.
+fn is_plain(experiment: Option<&NewExperiment>, run: &NewRun, options: &BatchOptions<'_>) -> bool {
+    experiment.is_none()
+        && run.idempotency_key.is_none()
+        && run.tags.is_empty()
+        && options.scenario_patches.iter().all(Option::is_none)
+        && (options.client.is_none() || options.max_per_client == 0)
 }
 
 pub(crate) fn metric_column_run<R: Row>(row: &R) -> DbResult<MetricColumnRun>
@@ -916,34 +1003,34 @@ async fn replayed_experiment(
     Ok(Some(InsertOutcome::ReplayedExperiment { id, run_ids }))
 }
 
-/// Writes a run's trace inside the caller's transaction.
-pub(crate) async fn insert_trace(
-    tx: &mut sqlx::SqliteConnection,
+/// Appends the statements that write a run's trace (its row and its chunks' rows, 100 a
+/// statement) to `sql`, a script of statements sent to the writer at once.
+pub(crate) fn push_trace(
+    sql: &mut QueryBuilder<Sqlite>,
     run_id: &str,
     trace: &EncodedTrace,
     encoding: &str,
     decimation: u32,
-) -> DbResult<()> {
-    sqlx::query(
-        "INSERT INTO traces (run_id, columns_json, derived_json, row_count, chunk_rows, encoding, raw_bytes, stored_bytes, decimation) \
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-    )
-    .bind(run_id)
-    .bind(serde_json::to_string(&trace.columns).unwrap_or_else(|_| "[]".into()))
-    .bind(serde_json::to_string(&trace.derived).unwrap_or_else(|_| "[]".into()))
-    .bind(trace.row_count as i64)
-    .bind(trace.chunk_rows as i64)
-    .bind(encoding)
-    .bind(trace.raw_bytes() as i64)
-    .bind(trace.stored_bytes() as i64)
-    .bind(i64::from(decimation))
-    .execute(&mut *tx)
-    .await?;
+) {
+    sql.push(
+        "INSERT INTO traces (run_id, columns_json, derived_json, row_count, chunk_rows, encoding, \
+         raw_bytes, stored_bytes, decimation) ",
+    );
+    sql.push_values([trace], |mut row, trace| {
+        row.push_bind(run_id.to_string())
+            .push_bind(serde_json::to_string(&trace.columns).unwrap_or_else(|_| "[]".into()))
+            .push_bind(serde_json::to_string(&trace.derived).unwrap_or_else(|_| "[]".into()))
+            .push_bind(trace.row_count as i64)
+            .push_bind(trace.chunk_rows as i64)
+            .push_bind(encoding.to_string())
+            .push_bind(trace.raw_bytes() as i64)
+            .push_bind(trace.stored_bytes() as i64)
+            .push_bind(i64::from(decimation));
+    });
+    sql.push(";\n");
     for batch in trace.chunks.chunks(100) {
-        let mut insert = QueryBuilder::<Sqlite>::new(
-            "INSERT INTO trace_chunks (run_id, channel, chunk, first_row, row_count, data) ",
-        );
-        insert.push_values(batch, |mut row, chunk| {
+        sql.push("INSERT INTO trace_chunks (run_id, channel, chunk, first_row, row_count, data) ");
+        sql.push_values(batch, |mut row, chunk| {
             row.push_bind(run_id.to_string())
                 .push_bind(chunk.channel as i64)
                 .push_bind(chunk.chunk as i64)
@@ -951,9 +1038,8 @@ pub(crate) async fn insert_trace(
                 .push_bind(chunk.rows as i64)
                 .push_bind(chunk.data.clone());
         });
-        insert.build().execute(&mut *tx).await?;
+        sql.push(";\n");
     }
-    Ok(())
 }
 
 /// The named metrics (both unit systems) of an experiment's runs, after `prefix` (empty, or

@@ -241,3 +241,80 @@ async fn a_run_taken_ahead_keeps_its_lease_while_the_run_before_it_simulates() {
     }
     app.stop().await;
 }
+
+/// `/metrics` reads the runs by status and the trace bytes from running totals (on SQLite,
+/// kept by triggers): they follow every way a run enters, moves and leaves, a trace included.
+#[tokio::test]
+async fn the_runs_by_status_and_trace_bytes_follow_submits_claims_results_and_deletes() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(&test_database(dir.path(), "totals.db").await, 2)
+        .await
+        .unwrap();
+    let count = |counts: &[(RunStatus, i64)], status: RunStatus| {
+        counts.iter().find(|(s, _)| *s == status).map_or(0, |c| c.1)
+    };
+    let mut tagged = new_run("run_tagged");
+    tagged.tags = vec!["t".into()];
+    for run in [new_run("run_a"), new_run("run_b"), tagged] {
+        let inserted = store.insert_runs(None, &[run], 10).await.unwrap();
+        assert_eq!(inserted, rovlab_server::store::InsertOutcome::Inserted);
+    }
+    let counts = store.status_counts().await.unwrap();
+    assert_eq!(count(&counts, RunStatus::Queued), 3);
+    assert_eq!(
+        store
+            .insert_runs(None, &[new_run("run_over")], 3)
+            .await
+            .unwrap(),
+        rovlab_server::store::InsertOutcome::QueueFull { queued: 3 },
+        "a lone run beyond the queue's room is refused"
+    );
+    assert_eq!(store.trace_bytes().await.unwrap(), (0, 0));
+
+    let lease = Duration::from_secs(30);
+    let first = queue::claim(&store, lease).await.unwrap().expect("a claim");
+    let second = queue::claim(&store, lease).await.unwrap().expect("a claim");
+    let counts = store.status_counts().await.unwrap();
+    assert_eq!(count(&counts, RunStatus::Queued), 1);
+    assert_eq!(count(&counts, RunStatus::Running), 2);
+    let run = store.get_run(&first.run_id).await.unwrap().unwrap();
+    assert_eq!(
+        run.attempt_workers.len(),
+        1,
+        "the claim records its attempt"
+    );
+
+    let columns: Vec<String> = ["t", "x"].map(String::from).to_vec();
+    let data = vec![vec![0.0, 0.1, 0.2], vec![1.0, 2.0, 3.0]];
+    let trace = rovlab_server::trace_codec::encode_trace(&columns, &data, 2, &[]);
+    let (raw, stored) = (trace.raw_bytes() as i64, trace.stored_bytes() as i64);
+    let with_trace = FinishedRun {
+        trace: Some(trace),
+        ..finished()
+    };
+    assert!(queue::finish(&store, &first, &with_trace).await.unwrap());
+    assert!(queue::finish(&store, &second, &finished()).await.unwrap());
+    let counts = store.status_counts().await.unwrap();
+    assert_eq!(count(&counts, RunStatus::Running), 0);
+    assert_eq!(count(&counts, RunStatus::Done), 2);
+    assert_eq!(store.trace_bytes().await.unwrap(), (raw, stored));
+    assert!(raw > 0 && stored > 0);
+    assert_eq!(store.metrics(&first.run_id).await.unwrap().len(), 1);
+    let info = store.trace_info(&first.run_id).await.unwrap().unwrap();
+    assert_eq!(info.row_count, 3);
+
+    store
+        .delete_run(&first.run_id)
+        .await
+        .unwrap()
+        .expect("deleted");
+    let counts = store.status_counts().await.unwrap();
+    assert_eq!(count(&counts, RunStatus::Done), 1);
+    assert_eq!(count(&counts, RunStatus::Queued), 1);
+    assert_eq!(
+        store.trace_bytes().await.unwrap(),
+        (0, 0),
+        "its trace went with it"
+    );
+    store.close().await;
+}
