@@ -413,7 +413,7 @@ impl SqliteStore {
                 }
             }
         }
-        let queued = queued_runs(&mut *tx).await?;
+        let queued = queued_runs(&mut tx).await?;
         if queued as usize + runs.len() > max_queue {
             return Ok(InsertOutcome::QueueFull { queued });
         }
