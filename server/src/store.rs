@@ -874,7 +874,7 @@ impl SqliteStore {
     }
 
     /// Runs per status, for `/metrics`.
-    /// Read from the running totals the triggers of migration `20261217030000_running_totals`
+    /// Read from the running totals the triggers of migration `20261217030200_running_totals`
     /// keep, not by counting `runs`: a scrape costs the same at 100 000 runs as at 10.
     pub async fn status_counts(&self) -> DbResult<Vec<(RunStatus, i64)>> {
         let rows = sqlx::query("SELECT status, runs AS n FROM run_status_counts")
