@@ -14,7 +14,7 @@ use crate::control::{ForceTransform, body_force_4dof};
 use crate::experiment::scenario::{AllocationSpec, ControllerSpec, Scenario};
 use crate::math::wrap_angle;
 use crate::plant::dynamics::Attitude;
-use crate::plant::thrusters::{MAX_THRUSTERS, THRUSTERS, ThrustCommand, Thrusters};
+use crate::plant::thrusters::{MAX_THRUSTERS, THRUSTERS, ThrustCommand, ThrustVector, Thrusters};
 use crate::reference::ReferenceSample;
 
 /// What the loop writes into a channel at a logged sample: one component of one of its signals.
@@ -414,7 +414,10 @@ pub struct Sample<'a> {
     pub force_inertial: &'a Vector4<f64>,
     /// The roll/pitch hold's [K_η, M_η].
     pub roll_pitch_force: &'a [f64; 2],
+    /// Desired thrust and input of the command (its `thrust` is not read: see `thrust`).
     pub command: &'a ThrustCommand,
+    /// What the motors gave: the command's thrust, or the thrust state under thruster dynamics.
+    pub thrust: &'a ThrustVector,
     pub payloads_held: usize,
     /// The estimator's x̂, when one runs.
     pub estimate: Option<&'a [f64]>,
@@ -470,7 +473,7 @@ impl Sample<'_> {
             Signal::DesiredThrust,
             self.command.desired_thrust.as_slice(),
         );
-        put(Signal::Thrust, self.command.thrust.as_slice());
+        put(Signal::Thrust, self.thrust.as_slice());
         put(Signal::Voltage, self.command.voltage.as_slice());
         put(Signal::PayloadsHeld, &[self.payloads_held as f64]);
         match self.estimate {

@@ -122,20 +122,23 @@ impl MetricsAccumulator {
             self.error_squares[i] += error[i] * error[i];
             self.max_abs_error[i] = self.max_abs_error[i].max(error[i].abs());
         }
-        let thrust = ThrustVector::from_fn(|i, _| if i < L { thrust[i] } else { 0.0 });
-        for i in 0..self.thrusters {
-            self.thrust_squares[i] += thrust[i] * thrust[i];
+        // Over the vehicle's thrusters only: the others' sums are never reported.
+        let first = self.last_thrust.is_none();
+        let last = self.last_thrust.get_or_insert_with(ThrustVector::zeros);
+        for i in 0..self.thrusters.min(L) {
+            let f = thrust[i];
+            self.thrust_squares[i] += f * f;
             if saturated.get(i).copied().unwrap_or(false) {
                 self.saturated[i] += 1;
             }
+            if !first {
+                let change = f - last[i];
+                self.thrust_change_squares[i] += change * change;
+            }
+            last[i] = f;
         }
         self.roll_pitch_squares[0] += roll * roll;
         self.roll_pitch_squares[1] += pitch * pitch;
-        if let Some(last) = self.last_thrust {
-            let change = thrust - last;
-            self.thrust_change_squares += change.component_mul(&change);
-        }
-        self.last_thrust = Some(thrust);
         self.max_abs_roll = self.max_abs_roll.max(roll.abs());
         self.max_abs_pitch = self.max_abs_pitch.max(pitch.abs());
     }

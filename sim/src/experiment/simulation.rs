@@ -46,8 +46,8 @@ type Augmented = SVector<f64, { 12 + MAX_CONTROLLER_STATES + MAX_THRUSTERS }>;
 /// Beyond this tilt T(η) of (3c) is numerically singular: the run cannot go on.
 const HARD_TILT_LIMIT_RAD: f64 = 1.55;
 /// One controller call in this many is timed for `controller_seconds_*`: reading the clock around
-/// every call costs 5 % of a PID run.
-const CONTROLLER_TIMING_EVERY: usize = 4;
+/// every call costs 5 % of a PID run, around every fourth still 1 %.
+const CONTROLLER_TIMING_EVERY: usize = 16;
 /// How often (in plant steps) progress is reported and cancellation asked.
 const PROGRESS_EVERY_STEPS: usize = 100;
 
@@ -593,9 +593,7 @@ impl<'a> Simulation<'a> {
                     plant_step: self.scenario.simulation.step_s,
                     stage,
                 };
-                let n = self.controller_states;
-                let continuous: [f64; MAX_CONTROLLER_STATES] =
-                    std::array::from_fn(|i| state[12 + i]);
+                let continuous = &state.as_slice()[12..12 + self.controller_states];
                 // Every CONTROLLER_TIMING_EVERY-th major-step call is timed (per-stage calls are
                 // the same work again).
                 let timed = stage == 0 && self.major_calls.is_multiple_of(CONTROLLER_TIMING_EVERY);
@@ -603,7 +601,7 @@ impl<'a> Simulation<'a> {
                     self.major_calls += 1;
                 }
                 let started = timed.then(|| self.stopwatch.seconds());
-                let force = controller.evaluate(&input, &continuous[..n]);
+                let force = controller.evaluate(&input, continuous);
                 if let Some(started) = started {
                     self.metrics
                         .record_controller_call(self.stopwatch.seconds_since(started));
@@ -802,12 +800,11 @@ impl<'a> Simulation<'a> {
                     plant_step: self.scenario.simulation.step_s,
                     stage,
                 };
-                let continuous: [f64; MAX_CONTROLLER_STATES] = std::array::from_fn(|i| x[12 + i]);
-                let mut rate = [0.0; MAX_CONTROLLER_STATES];
-                controller.state_derivative(&input, &continuous[..n], &mut rate[..n]);
-                for i in 0..n {
-                    d[12 + i] = rate[i];
-                }
+                // The states and their rates in place (no copies through stack arrays); a rate the
+                // controller leaves unset is zero.
+                let rate = &mut d.as_mut_slice()[12..12 + n];
+                rate.fill(0.0);
+                controller.state_derivative(&input, &x.as_slice()[12..12 + n], rate);
             }
         }
     }
@@ -847,10 +844,6 @@ impl<'a> Simulation<'a> {
             return;
         }
         // The trace's `thrust_*` is what the motors gave (the thrust state under thruster dynamics).
-        let command = ThrustCommand {
-            thrust: applied,
-            ..*c
-        };
         let sample = Sample {
             time,
             state: &state.as_slice()[0..12],
@@ -858,7 +851,8 @@ impl<'a> Simulation<'a> {
             error: &output.error,
             force_inertial: &output.force_inertial,
             roll_pitch_force: &output.roll_pitch_force,
-            command: &command,
+            command: c,
+            thrust: &applied,
             payloads_held: self.held.len(),
             estimate: self.estimate.as_ref().map(|e| e.as_slice()),
         };
