@@ -450,9 +450,9 @@ const FRAME_LEN: usize = 46 + 3 * MAX_THRUSTERS;
 type Frame = [f64; FRAME_LEN];
 
 impl Sample<'_> {
-    /// The sample's signals, flat: what each channel's offset reads.
-    fn frame(&self) -> Frame {
-        let mut frame = [0.0; FRAME_LEN];
+    /// The sample's signals, flat, written over `frame` (every entry): what each channel's offset
+    /// reads.
+    fn write_frame(&self, frame: &mut Frame) {
         let mut put = |signal: Signal, values: &[f64]| {
             let at = signal.frame_offset();
             frame[at..at + values.len()].copy_from_slice(values);
@@ -482,32 +482,31 @@ impl Sample<'_> {
         }
         put(Signal::RollPitchError, &[-self.state[3], -self.state[4]]);
         put(Signal::RollPitchForce, self.roll_pitch_force);
-        frame
     }
 }
 
-/// Rows a [`RowBlock`] gathers before they go to the trace's columns: small enough to stay in the
-/// L1 cache, and each column then grows by a run of values at a time (one push per value into
-/// every column per sample cost twice as much).
-pub const TRACE_BLOCK_ROWS: usize = 64;
+/// Rows a [`RowBlock`] gathers before they go to the trace's columns: few enough that their frames
+/// stay in the L1 cache, and each column then grows by a run of values at a time (one push per value
+/// into every column per sample cost twice as much).
+pub const TRACE_BLOCK_ROWS: usize = 32;
 
-/// Logged rows not yet in the trace's columns, column-major: channel `c`'s values are
-/// `values[c·TRACE_BLOCK_ROWS..][..rows]`.
+/// Logged rows not yet in the trace's columns: each row's whole [`Frame`] as the loop wrote it (one
+/// contiguous write per sample), picked apart into the channels' columns when the block is flushed.
 #[derive(Debug, Clone)]
 pub struct RowBlock {
-    values: Vec<f64>,
+    frames: Vec<Frame>,
     rows: usize,
+    /// Per channel, where its value sits in a frame.
+    frame_offsets: Vec<usize>,
 }
 
 impl RowBlock {
     /// The rows held, appended to `columns` (one per channel); the block is empty after.
     pub fn flush(&mut self, columns: &mut [Vec<f64>]) {
-        debug_assert_eq!(columns.len() * TRACE_BLOCK_ROWS, self.values.len());
-        for (column, values) in columns
-            .iter_mut()
-            .zip(self.values.chunks_exact(TRACE_BLOCK_ROWS))
-        {
-            column.extend_from_slice(&values[..self.rows]);
+        debug_assert_eq!(columns.len(), self.frame_offsets.len());
+        let frames = &self.frames[..self.rows];
+        for (column, &at) in columns.iter_mut().zip(&self.frame_offsets) {
+            column.extend(frames.iter().map(|frame| frame[at]));
         }
         self.rows = 0;
     }
@@ -634,26 +633,20 @@ impl ChannelSet {
         names
     }
 
-    /// A block of rows for [`Self::record`], one column of [`TRACE_BLOCK_ROWS`] values per channel.
+    /// A block of [`TRACE_BLOCK_ROWS`] rows for [`Self::record`].
     pub fn row_block(&self) -> RowBlock {
         RowBlock {
-            values: vec![0.0; self.len() * TRACE_BLOCK_ROWS],
+            frames: vec![[0.0; FRAME_LEN]; TRACE_BLOCK_ROWS],
             rows: 0,
+            frame_offsets: self.frame_offsets.clone(),
         }
     }
 
     /// Append one row (one value per channel, in order) from the loop's values to `block`, and the
     /// block to `columns` (one per channel) once it is full.
     pub fn record(&self, sample: &Sample, block: &mut RowBlock, columns: &mut [Vec<f64>]) {
-        let frame = sample.frame();
-        let row = block.rows;
-        for (column, &at) in block
-            .values
-            .chunks_exact_mut(TRACE_BLOCK_ROWS)
-            .zip(&self.frame_offsets)
-        {
-            column[row] = frame[at];
-        }
+        debug_assert_eq!(self.frame_offsets, block.frame_offsets);
+        sample.write_frame(&mut block.frames[block.rows]);
         block.rows += 1;
         if block.rows == TRACE_BLOCK_ROWS {
             block.flush(columns);

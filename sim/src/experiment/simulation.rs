@@ -552,9 +552,14 @@ impl<'a> Simulation<'a> {
         let plant: State = state.fixed_rows::<12>(0).into_owned();
         let truth = ControlView::of(&plant);
         let attitude = truth.attitude;
+        // The truth, or (at a major step with an estimator) the estimate: copied only then.
+        let estimate_view;
         let seen = match (stage, &self.estimate_view) {
-            (0, Some(view)) => *view,
-            _ => truth,
+            (0, Some(view)) => {
+                estimate_view = *view;
+                &estimate_view
+            }
+            _ => &truth,
         };
         if stage == 0 {
             if !self.thruster_dynamics.is_none() {
