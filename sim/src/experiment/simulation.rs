@@ -192,7 +192,9 @@ struct Simulation<'a> {
     major_calls: usize,
     /// The last reference sample: RK4's second and third stages share their time, and the fourth
     /// stage's t + dt is often bit for bit the next step's (k + 1)·dt.
-    last_reference: std::cell::Cell<(f64, ReferenceSample)>,
+    last_reference: std::cell::Cell<ReferenceSample>,
+    /// The time of `last_reference` (apart, so a miss does not copy the sample out).
+    last_reference_time: std::cell::Cell<f64>,
     /// Where the reference found the last sample (see [`Reference::sample_near`]).
     reference_hint: std::cell::Cell<usize>,
     metrics: MetricsAccumulator,
@@ -274,7 +276,8 @@ impl<'a> Simulation<'a> {
             applied_force_inertial: Vector4::zeros(),
             last_body_force: Vector6::zeros(),
             major_calls: 0,
-            last_reference: std::cell::Cell::new((f64::NAN, ReferenceSample::default())),
+            last_reference: std::cell::Cell::new(ReferenceSample::default()),
+            last_reference_time: std::cell::Cell::new(f64::NAN),
             reference_hint: std::cell::Cell::new(0),
             metrics: MetricsAccumulator::new(scenario.simulation.step_s).for_vehicle(
                 scenario.vehicle.thrusters.count(),
@@ -680,14 +683,14 @@ impl<'a> Simulation<'a> {
     }
 
     fn reference_at(&self, time: f64) -> ReferenceSample {
-        let (cached_time, cached) = self.last_reference.get();
-        if cached_time == time {
-            return cached;
+        if self.last_reference_time.get() == time {
+            return self.last_reference.get();
         }
         let mut hint = self.reference_hint.get();
         let sample = self.reference.sample_near(time, &mut hint);
         self.reference_hint.set(hint);
-        self.last_reference.set((time, sample));
+        self.last_reference.set(sample);
+        self.last_reference_time.set(time);
         sample
     }
 

@@ -209,10 +209,11 @@ pub fn coriolis_force(body: &RigidBody, nu: &Vector6<f64>, nu_r: &Vector6<f64>) 
     let w = nu.fixed_rows::<3>(3).into_owned();
     let m = body.mass;
     let r_g = &body.center_of_gravity;
-    // (11b): [−m S(v) ω − m S(ω) S(r_g) ω ; −m S(v) v + m S(r_g) S(ω) v − S(I ω) ω]
+    // (11b): [−m S(v) ω − m S(ω) S(r_g) ω ; −m S(v) v + m S(r_g) S(ω) v − S(I ω) ω]. S(v) v = v × v
+    // is exactly zero for a finite v, and −m·(+0) = −0 added to anything leaves it as it is, so the
+    // term is left out: the same bits (a non-finite v ends the run either way).
     let rigid_linear = -m * v.cross(&w) - m * w.cross(&r_g.cross(&w));
-    let rigid_angular =
-        -m * v.cross(&v) + m * r_g.cross(&w.cross(&v)) - (body.inertia_origin * w).cross(&w);
+    let rigid_angular = m * r_g.cross(&w.cross(&v)) - (body.inertia_origin * w).cross(&w);
     // (11c) with a = M_A,11 v_r + M_A,12 ω_r and b = M_A,21 v_r + M_A,22 ω_r, both at once from the
     // 6×3 column blocks of M_A: the same products summed in the same order as the four 3×3 blocks.
     let a_m = &body.added_mass;
