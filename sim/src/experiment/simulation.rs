@@ -554,7 +554,6 @@ impl<'a> Simulation<'a> {
     fn evaluate(&mut self, stage: usize, time: f64, state: &Augmented, update: bool) -> LoopOutput {
         let plant: State = state.fixed_rows::<12>(0).into_owned();
         let truth = ControlView::of(&plant);
-        let attitude = truth.attitude;
         // The truth, or (at a major step with an estimator) the estimate: copied only then.
         let estimate_view;
         let seen = match (stage, &self.estimate_view) {
@@ -642,7 +641,7 @@ impl<'a> Simulation<'a> {
             .thrusters
             .generalised_force(&self.applied_thrust(state, &command));
         LoopOutput {
-            attitude,
+            attitude: truth.attitude,
             reference,
             error,
             control_error,
