@@ -46,8 +46,8 @@ type Augmented = SVector<f64, { 12 + MAX_CONTROLLER_STATES + MAX_THRUSTERS }>;
 /// Beyond this tilt T(η) of (3c) is numerically singular: the run cannot go on.
 const HARD_TILT_LIMIT_RAD: f64 = 1.55;
 /// One controller call in this many is timed for `controller_seconds_*`: reading the clock around
-/// every call costs 5 % of a PID run.
-const CONTROLLER_TIMING_EVERY: usize = 4;
+/// every call costs 5 % of a PID run, around every fourth still 1 %.
+const CONTROLLER_TIMING_EVERY: usize = 16;
 /// How often (in plant steps) progress is reported and cancellation asked.
 const PROGRESS_EVERY_STEPS: usize = 100;
 
@@ -192,7 +192,9 @@ struct Simulation<'a> {
     major_calls: usize,
     /// The last reference sample: RK4's second and third stages share their time, and the fourth
     /// stage's t + dt is often bit for bit the next step's (k + 1)·dt.
-    last_reference: std::cell::Cell<(f64, ReferenceSample)>,
+    last_reference: std::cell::Cell<ReferenceSample>,
+    /// The time of `last_reference` (apart, so a miss does not copy the sample out).
+    last_reference_time: std::cell::Cell<f64>,
     /// Where the reference found the last sample (see [`Reference::sample_near`]).
     reference_hint: std::cell::Cell<usize>,
     metrics: MetricsAccumulator,
@@ -274,7 +276,8 @@ impl<'a> Simulation<'a> {
             applied_force_inertial: Vector4::zeros(),
             last_body_force: Vector6::zeros(),
             major_calls: 0,
-            last_reference: std::cell::Cell::new((f64::NAN, ReferenceSample::default())),
+            last_reference: std::cell::Cell::new(ReferenceSample::default()),
+            last_reference_time: std::cell::Cell::new(f64::NAN),
             reference_hint: std::cell::Cell::new(0),
             metrics: MetricsAccumulator::new(scenario.simulation.step_s).for_vehicle(
                 scenario.vehicle.thrusters.count(),
@@ -551,10 +554,14 @@ impl<'a> Simulation<'a> {
     fn evaluate(&mut self, stage: usize, time: f64, state: &Augmented, update: bool) -> LoopOutput {
         let plant: State = state.fixed_rows::<12>(0).into_owned();
         let truth = ControlView::of(&plant);
-        let attitude = truth.attitude;
+        // The truth, or (at a major step with an estimator) the estimate: copied only then.
+        let estimate_view;
         let seen = match (stage, &self.estimate_view) {
-            (0, Some(view)) => *view,
-            _ => truth,
+            (0, Some(view)) => {
+                estimate_view = *view;
+                &estimate_view
+            }
+            _ => &truth,
         };
         if stage == 0 {
             if !self.thruster_dynamics.is_none() {
@@ -593,9 +600,7 @@ impl<'a> Simulation<'a> {
                     plant_step: self.scenario.simulation.step_s,
                     stage,
                 };
-                let n = self.controller_states;
-                let continuous: [f64; MAX_CONTROLLER_STATES] =
-                    std::array::from_fn(|i| state[12 + i]);
+                let continuous = &state.as_slice()[12..12 + self.controller_states];
                 // Every CONTROLLER_TIMING_EVERY-th major-step call is timed (per-stage calls are
                 // the same work again).
                 let timed = stage == 0 && self.major_calls.is_multiple_of(CONTROLLER_TIMING_EVERY);
@@ -603,7 +608,7 @@ impl<'a> Simulation<'a> {
                     self.major_calls += 1;
                 }
                 let started = timed.then(|| self.stopwatch.seconds());
-                let force = controller.evaluate(&input, &continuous[..n]);
+                let force = controller.evaluate(&input, continuous);
                 if let Some(started) = started {
                     self.metrics
                         .record_controller_call(self.stopwatch.seconds_since(started));
@@ -636,7 +641,7 @@ impl<'a> Simulation<'a> {
             .thrusters
             .generalised_force(&self.applied_thrust(state, &command));
         LoopOutput {
-            attitude,
+            attitude: truth.attitude,
             reference,
             error,
             control_error,
@@ -677,14 +682,14 @@ impl<'a> Simulation<'a> {
     }
 
     fn reference_at(&self, time: f64) -> ReferenceSample {
-        let (cached_time, cached) = self.last_reference.get();
-        if cached_time == time {
-            return cached;
+        if self.last_reference_time.get() == time {
+            return self.last_reference.get();
         }
         let mut hint = self.reference_hint.get();
         let sample = self.reference.sample_near(time, &mut hint);
         self.reference_hint.set(hint);
-        self.last_reference.set((time, sample));
+        self.last_reference.set(sample);
+        self.last_reference_time.set(time);
         sample
     }
 
@@ -802,12 +807,11 @@ impl<'a> Simulation<'a> {
                     plant_step: self.scenario.simulation.step_s,
                     stage,
                 };
-                let continuous: [f64; MAX_CONTROLLER_STATES] = std::array::from_fn(|i| x[12 + i]);
-                let mut rate = [0.0; MAX_CONTROLLER_STATES];
-                controller.state_derivative(&input, &continuous[..n], &mut rate[..n]);
-                for i in 0..n {
-                    d[12 + i] = rate[i];
-                }
+                // The states and their rates in place (no copies through stack arrays); a rate the
+                // controller leaves unset is zero.
+                let rate = &mut d.as_mut_slice()[12..12 + n];
+                rate.fill(0.0);
+                controller.state_derivative(&input, &x.as_slice()[12..12 + n], rate);
             }
         }
     }
@@ -847,10 +851,6 @@ impl<'a> Simulation<'a> {
             return;
         }
         // The trace's `thrust_*` is what the motors gave (the thrust state under thruster dynamics).
-        let command = ThrustCommand {
-            thrust: applied,
-            ..*c
-        };
         let sample = Sample {
             time,
             state: &state.as_slice()[0..12],
@@ -858,7 +858,8 @@ impl<'a> Simulation<'a> {
             error: &output.error,
             force_inertial: &output.force_inertial,
             roll_pitch_force: &output.roll_pitch_force,
-            command: &command,
+            command: c,
+            thrust: &applied,
             payloads_held: self.held.len(),
             estimate: self.estimate.as_ref().map(|e| e.as_slice()),
         };
