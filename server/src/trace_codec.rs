@@ -126,49 +126,117 @@ pub fn encode_trace(
     }
 }
 
+/// Calls `function::<N>(args)` with the predictor's order `order` as the constant `N`, so each
+/// order's loop is unrolled and vectorised.
+macro_rules! with_order {
+    ($order:expr, $function:ident, $($arg:expr),*) => {
+        match $order {
+            0 => $function::<0>($($arg),*),
+            1 => $function::<1>($($arg),*),
+            2 => $function::<2>($($arg),*),
+            3 => $function::<3>($($arg),*),
+            4 => $function::<4>($($arg),*),
+            5 => $function::<5>($($arg),*),
+            6 => $function::<6>($($arg),*),
+            7 => $function::<7>($($arg),*),
+            8 => $function::<8>($($arg),*),
+            9 => $function::<9>($($arg),*),
+            _ => $function::<10>($($arg),*),
+        }
+    };
+}
+
 /// Encodes one run of samples (see the module docs for the format).
 pub fn encode_chunk(values: &[f64]) -> Vec<u8> {
+    SCRATCH.with_borrow_mut(|scratch| {
+        let Scratch {
+            shuffled,
+            compressed,
+        } = scratch;
+        shuffled.resize(values.len() * 8, 0);
+        let order = choose_and_shuffle(values, shuffled);
+        compressed.resize(zstd::zstd_safe::compress_bound(shuffled.len()), 0);
+        let written = COMPRESSOR
+            .with_borrow_mut(|compressor| {
+                compressor.compress_to_buffer(&shuffled[..], &mut compressed[..])
+            })
+            .expect("zstd compression into a buffer of the bound cannot fail");
+        // The header byte, then the frame: a blob of its exact size (the bound is ~4x larger).
+        let mut blob = Vec::with_capacity(1 + written);
+        blob.push(order);
+        blob.extend_from_slice(&compressed[..written]);
+        blob
+    })
+}
+
+/// Buffers of one thread's encoder, reused from chunk to chunk: sized for the largest chunk it
+/// has seen, so a worker allocates (and the kernel zero-fills) them once, not per chunk.
+#[derive(Default)]
+struct Scratch {
+    shuffled: Vec<u8>,
+    compressed: Vec<u8>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
+/// Picks the predictor (see [`probe_bits`]) and writes its byte-shuffled residuals into `out`
+/// (`values.len() * 8` bytes); returns its order. Compiled twice: once for the CPU baseline and
+/// once with AVX2 (chosen at run time), where the residual loops run four rows per instruction.
+/// Both do the same IEEE arithmetic in the same order (Rust never fuses a multiply and an add),
+/// so they write the same bytes.
+fn choose_and_shuffle(values: &[f64], out: &mut [u8]) -> u8 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { choose_and_shuffle_avx2(values, out) };
+    }
+    choose_and_shuffle_inline(values, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn choose_and_shuffle_avx2(values: &[f64], out: &mut [u8]) -> u8 {
+    choose_and_shuffle_inline(values, out)
+}
+
+#[inline(always)]
+fn choose_and_shuffle_inline(values: &[f64], out: &mut [u8]) -> u8 {
     // The predictor whose residuals have the fewest significant bits compresses best. Estimating
     // that on a sample of rows is much cheaper than compressing with every predictor (and,
     // measured on the paper runs, within 2.5% of choosing by compressed size).
     let order = (0..=MAX_ORDER)
-        .min_by_key(|&order| probe_bits(values, order))
+        .min_by_key(|&order| with_order!(order, probe_bits, values))
         .expect("at least one predictor");
-    let shuffled = shuffled_residuals(values, order);
-    // The header byte, then the compressed frame written in place after it.
-    let mut blob = vec![0u8; 1 + zstd::zstd_safe::compress_bound(shuffled.len())];
-    blob[0] = order;
-    let written = COMPRESSOR
-        .with_borrow_mut(|compressor| compressor.compress_to_buffer(&shuffled, &mut blob[1..]))
-        .expect("zstd compression into a buffer of the bound cannot fail");
-    blob.truncate(1 + written);
-    blob
+    with_order!(order, shuffle_residuals, values, out);
+    order
 }
 
-/// Significant bits of the residuals of the predictor of `order` on the probe windows (see
+/// Significant bits of the residuals of the predictor of order `N` on the probe windows (see
 /// [`PROBE_WINDOWS`]). A window after the start is predicted from the samples before it, as the
 /// encoder predicts it.
-fn probe_bits(values: &[f64], order: u8) -> u64 {
-    let mut bits = 0u64;
-    let mut count = |skip: usize, window: &[f64]| {
-        for_each_residual(window, order, |i, word| {
-            if i >= skip {
-                bits += u64::from(64 - word.leading_zeros());
-            }
-        })
+#[inline(always)]
+fn probe_bits<const N: usize>(values: &[f64]) -> u64 {
+    let mut words = [0u64; PROBE_WINDOW_ROWS];
+    let bits = |start: usize, words: &mut [u64]| {
+        residual_words::<N>(values, start, words);
+        words
+            .iter()
+            .map(|word| u64::from(64 - word.leading_zeros()))
+            .sum::<u64>()
     };
     let n = values.len();
     if n <= PROBE_WINDOWS * PROBE_WINDOW_ROWS {
-        count(0, values);
-        return bits;
+        return (0..n)
+            .step_by(PROBE_WINDOW_ROWS)
+            .map(|start| bits(start, &mut words[..PROBE_WINDOW_ROWS.min(n - start)]))
+            .sum();
     }
     let last_start = n - PROBE_WINDOW_ROWS;
-    for window in 0..PROBE_WINDOWS {
-        let start = window * last_start / (PROBE_WINDOWS - 1);
-        let history = start.min(usize::from(order));
-        count(history, &values[start - history..start + PROBE_WINDOW_ROWS]);
-    }
-    bits
+    (0..PROBE_WINDOWS)
+        .map(|window| bits(window * last_start / (PROBE_WINDOWS - 1), &mut words))
+        .sum()
 }
 
 thread_local! {
@@ -240,77 +308,67 @@ const EXTRAPOLATION: [[f64; MAX_ORDER as usize + 1]; MAX_ORDER as usize + 1] = {
 /// differences of either sign have zero high bytes.
 #[cfg(test)]
 fn residuals(values: &[f64], order: u8) -> Vec<u64> {
-    let mut words = Vec::with_capacity(values.len());
-    for_each_residual(values, order, |_, word| words.push(word));
+    let mut words = vec![0; values.len()];
+    for start in (0..values.len()).step_by(SHUFFLE_BLOCK) {
+        let end = (start + SHUFFLE_BLOCK).min(values.len());
+        with_order!(order, residual_words, values, start, &mut words[start..end]);
+    }
     words
 }
 
-/// [`residuals`] byte-shuffled (see [`shuffle`]). The words of [`SHUFFLE_BLOCK`] rows at a time
-/// are gathered on the stack and written out plane by plane: eight sequential (vectorised)
-/// stores instead of eight scattered byte stores per sample.
-fn shuffled_residuals(values: &[f64], order: u8) -> Vec<u8> {
+/// [`residuals`] byte-shuffled (see [`shuffle`]) into `out`. The words of [`SHUFFLE_BLOCK`] rows
+/// at a time are computed on the stack and written out plane by plane: eight sequential
+/// (vectorised) stores instead of eight scattered byte stores per sample.
+#[inline(always)]
+fn shuffle_residuals<const N: usize>(values: &[f64], out: &mut [u8]) {
     let n = values.len();
-    let mut out = vec![0u8; n * 8];
-    if n == 0 {
-        return out;
-    }
-    let write = |out: &mut [u8], words: &[u64], first: usize| {
+    debug_assert_eq!(out.len(), n * 8);
+    let mut block = [0u64; SHUFFLE_BLOCK];
+    for first in (0..n).step_by(SHUFFLE_BLOCK) {
+        let words = &mut block[..SHUFFLE_BLOCK.min(n - first)];
+        residual_words::<N>(values, first, words);
         for (k, plane) in out.chunks_exact_mut(n).enumerate() {
             let shift = 8 * k as u32;
-            for (byte, word) in plane[first..first + words.len()].iter_mut().zip(words) {
+            for (byte, word) in plane[first..first + words.len()].iter_mut().zip(&*words) {
                 *byte = (word >> shift) as u8;
             }
         }
-    };
-    let mut block = [0u64; SHUFFLE_BLOCK];
-    for_each_residual(values, order, |i, word| {
-        block[i % SHUFFLE_BLOCK] = word;
-        if i % SHUFFLE_BLOCK == SHUFFLE_BLOCK - 1 {
-            write(&mut out, &block, i + 1 - SHUFFLE_BLOCK);
-        }
-    });
-    let rest = n % SHUFFLE_BLOCK;
-    write(&mut out, &block[..rest], n - rest);
-    out
+    }
 }
 
-/// Rows whose residual words [`shuffled_residuals`] holds at a time (2 KiB of stack).
+/// Rows whose residual words [`shuffle_residuals`] holds at a time (2 KiB of stack).
 const SHUFFLE_BLOCK: usize = 256;
 
-/// Calls `emit(i, residual)` for every sample in order. The predictor's order is a constant of
-/// each instance ([`residuals_of`]), so its loop unrolls; the arithmetic is [`predict`]'s, term
-/// by term, so the bits are the same.
-fn for_each_residual(values: &[f64], order: u8, emit: impl FnMut(usize, u64)) {
-    match order {
-        0 => residuals_of::<0>(values, emit),
-        1 => residuals_of::<1>(values, emit),
-        2 => residuals_of::<2>(values, emit),
-        3 => residuals_of::<3>(values, emit),
-        4 => residuals_of::<4>(values, emit),
-        5 => residuals_of::<5>(values, emit),
-        6 => residuals_of::<6>(values, emit),
-        7 => residuals_of::<7>(values, emit),
-        8 => residuals_of::<8>(values, emit),
-        9 => residuals_of::<9>(values, emit),
-        _ => residuals_of::<10>(values, emit),
+/// The residual words of rows `start..start + words.len()` of `values` under the predictor of
+/// order `N` (the rows before `start` are its history). The arithmetic is [`predict`]'s, term by
+/// term, so the bits are the same; past the first `N` rows every row is predicted the same way,
+/// so that loop unrolls over `k` and vectorises over the rows.
+#[inline(always)]
+fn residual_words<const N: usize>(values: &[f64], start: usize, words: &mut [u64]) {
+    let end = start + words.len();
+    let head = N.clamp(start, end) - start;
+    let (head_words, body) = words.split_at_mut(head);
+    for (i, word) in (start..).zip(head_words) {
+        *word = residual(values[i], predict(values, i, N as u8));
+    }
+    if body.is_empty() {
+        return;
+    }
+    let coefficients = &EXTRAPOLATION[N];
+    let history = &values[start + head - N..end];
+    assert_eq!(history.len(), body.len() + N);
+    for (j, word) in body.iter_mut().enumerate() {
+        let mut prediction = 0.0;
+        for k in 1..=N {
+            prediction += coefficients[k] * history[j + N - k];
+        }
+        *word = residual(history[j + N], prediction);
     }
 }
 
-fn residuals_of<const N: usize>(values: &[f64], mut emit: impl FnMut(usize, u64)) {
-    let residual =
-        |value: f64, prediction: f64| zigzag(value.to_bits().wrapping_sub(prediction.to_bits()));
-    let head = N.min(values.len());
-    for (i, &value) in values.iter().enumerate().take(head) {
-        emit(i, residual(value, predict(values, i, N as u8)));
-    }
-    let coefficients = &EXTRAPOLATION[N];
-    for i in head..values.len() {
-        let mut prediction = 0.0;
-        for k in 1..=N {
-            prediction += coefficients[k] * values[i - k];
-        }
-        emit(i, residual(values[i], prediction));
-    }
+#[inline(always)]
+fn residual(value: f64, prediction: f64) -> u64 {
+    zigzag(value.to_bits().wrapping_sub(prediction.to_bits()))
 }
 
 fn zigzag(difference: u64) -> u64 {
@@ -320,6 +378,14 @@ fn zigzag(difference: u64) -> u64 {
 
 fn unzigzag(word: u64) -> u64 {
     ((word >> 1) as i64 ^ -((word & 1) as i64)) as u64
+}
+
+/// [`shuffle_residuals`] of the predictor of `order`, on the CPU baseline.
+#[cfg(test)]
+fn shuffled_residuals(values: &[f64], order: u8) -> Vec<u8> {
+    let mut out = vec![0; values.len() * 8];
+    with_order!(order, shuffle_residuals, values, &mut out);
+    out
 }
 
 /// Byte plane `k` (little-endian byte `k` of every word) is stored contiguously.
@@ -355,21 +421,26 @@ mod tests {
         a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
     }
 
+    /// The residuals by [`predict`], one sample at a time.
+    fn definition(values: &[f64], order: u8) -> Vec<u64> {
+        (0..values.len())
+            .map(|i| {
+                zigzag(
+                    values[i]
+                        .to_bits()
+                        .wrapping_sub(predict(values, i, order).to_bits()),
+                )
+            })
+            .collect()
+    }
+
     #[test]
     fn the_unrolled_predictors_give_the_bits_of_the_definition() {
         let values: Vec<f64> = (0..500)
             .map(|i| (i as f64 * 0.01).sin() * 3.0 + if i % 97 == 0 { f64::NAN } else { 0.0 })
             .collect();
         for order in 0..=MAX_ORDER {
-            let definition: Vec<u64> = (0..values.len())
-                .map(|i| {
-                    zigzag(
-                        values[i]
-                            .to_bits()
-                            .wrapping_sub(predict(&values, i, order).to_bits()),
-                    )
-                })
-                .collect();
+            let definition = definition(&values, order);
             assert_eq!(residuals(&values, order), definition, "order {order}");
             assert_eq!(
                 shuffled_residuals(&values, order),
@@ -381,6 +452,32 @@ mod tests {
                 3,
                 "shorter than the order"
             );
+        }
+    }
+
+    /// The encoder's own path (vectorised where the CPU allows) writes the definition's bytes,
+    /// whatever the length: under a block, several blocks and a partial one, shorter than the
+    /// order.
+    #[test]
+    fn the_dispatched_encoder_writes_the_shuffled_definition() {
+        for n in [0, 1, 3, 11, 64, 255, 256, 257, 700, 7001] {
+            for signal in [
+                (0..n)
+                    .map(|i| (i as f64 * 0.013).sin() * 2.0)
+                    .collect::<Vec<f64>>(),
+                (0..n).map(|i| ((i * 7919) % 1013) as f64 / 7.0).collect(),
+                (0..n)
+                    .map(|i| if i % 5 == 0 { -0.0 } else { 1e300 * i as f64 })
+                    .collect(),
+            ] {
+                let mut out = vec![0xAA; n * 8];
+                let order = choose_and_shuffle(&signal, &mut out);
+                assert_eq!(
+                    out,
+                    shuffle(&definition(&signal, order)),
+                    "{n} rows, order {order}"
+                );
+            }
         }
     }
 
