@@ -176,6 +176,14 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 /// Resolves a run request into a validated scenario; errors name the field under `scenario`,
 /// `preset`, `controller`, `variant` or `overrides`.
 pub fn resolve_run(request: &RunRequest) -> Result<ResolvedRun, ServiceError> {
+    if let Some(run) = resolved_before(request) {
+        return Ok(run);
+    }
+    if let Some(key) = PresetKey::of(request) {
+        let mut run = key.resolve()?;
+        run.trace = request.trace.unwrap_or_default();
+        return Ok(run);
+    }
     let scenario = base_scenario(
         request.scenario.as_ref(),
         "scenario",
@@ -191,6 +199,76 @@ pub fn resolve_run(request: &RunRequest) -> Result<ResolvedRun, ServiceError> {
     let mut run = ResolvedRun::new(None, scenario);
     run.trace = request.trace.unwrap_or_default();
     Ok(run)
+}
+
+/// `request`'s run when it is a bare preset resolved before: no JSON work, so cheap enough for
+/// the async runtime. `None` otherwise ([`resolve_run`] then does the work).
+pub fn resolved_before(request: &RunRequest) -> Option<ResolvedRun> {
+    let mut run = PresetKey::of(request)?.resolved()?;
+    run.trace = request.trace.unwrap_or_default();
+    Some(run)
+}
+
+/// A preset named without a scenario or overrides: a pure function of these four names, so its
+/// run is resolved, validated and serialised once per process and then copied ([`PRESET_RUNS`]).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+struct PresetKey {
+    preset: String,
+    controller: Option<String>,
+    variant: Option<String>,
+    vehicle: Option<String>,
+}
+
+/// The runs of the presets submitted so far, by their names. Only presets that resolved are
+/// kept, so it holds at most one entry per valid combination of names (a few dozen).
+static PRESET_RUNS: std::sync::LazyLock<
+    std::sync::Mutex<std::collections::HashMap<PresetKey, ResolvedRun>>,
+> = std::sync::LazyLock::new(Default::default);
+
+impl PresetKey {
+    /// The key of `request` when it is a bare preset (no scenario, no overrides).
+    fn of(request: &RunRequest) -> Option<PresetKey> {
+        match (&request.scenario, &request.preset, &request.overrides) {
+            (None, Some(preset), None) => Some(PresetKey {
+                preset: preset.clone(),
+                controller: request.controller.clone(),
+                variant: request.variant.clone(),
+                vehicle: request.vehicle.clone(),
+            }),
+            _ => None,
+        }
+    }
+
+    /// The run resolved before for these names, if any.
+    fn resolved(&self) -> Option<ResolvedRun> {
+        PRESET_RUNS
+            .lock()
+            .expect("preset runs lock")
+            .get(self)
+            .cloned()
+    }
+
+    /// Resolves the preset (errors as [`base_scenario`] and [`scenario_from_value`] name them)
+    /// and keeps the run. The preset's scenario is validated as it is, not through JSON: the
+    /// canonical JSON is the same (`preset_runs_are_the_runs_of_their_json_round_trip`).
+    fn resolve(&self) -> Result<ResolvedRun, ServiceError> {
+        let scenario = presets::preset_on(
+            &self.preset,
+            self.controller.as_deref(),
+            self.variant.as_deref(),
+            self.vehicle.as_deref(),
+        )
+        .map_err(|e| ServiceError::spec(e, ""))?;
+        scenario
+            .validate()
+            .map_err(|e| ServiceError::spec(e, "scenario"))?;
+        let run = ResolvedRun::new(None, scenario);
+        PRESET_RUNS
+            .lock()
+            .expect("preset runs lock")
+            .insert(self.clone(), run.clone());
+        Ok(run)
+    }
 }
 
 /// The base scenario as JSON (not yet validated: overrides may still fix it).
@@ -632,6 +710,76 @@ mod tests {
             controller: Some(controller.into()),
             ..Default::default()
         }
+    }
+
+    /// A bare preset is resolved from its scenario as built, and then from the cache; both must
+    /// give the run that the JSON round trip (preset → JSON → validated scenario) gives, to the
+    /// byte of its canonical JSON, for every preset, controller, variant and vehicle.
+    #[test]
+    fn preset_runs_are_the_runs_of_their_json_round_trip() {
+        let mut resolved = 0;
+        for preset in presets::PRESETS {
+            for controller in presets::PAPER_CONTROLLERS.into_iter().chain(["open_loop"]) {
+                for variant in [None, Some("authors")] {
+                    for vehicle in presets::VEHICLES {
+                        let Ok(scenario) =
+                            presets::preset_on(preset, Some(controller), variant, Some(vehicle))
+                        else {
+                            continue;
+                        };
+                        let round_trip = ResolvedRun::new(
+                            None,
+                            scenario_from_value(scenario.to_value()).unwrap(),
+                        );
+                        let request = RunRequest {
+                            preset: Some(preset.into()),
+                            controller: Some(controller.into()),
+                            variant: variant.map(Into::into),
+                            vehicle: Some(vehicle.into()),
+                            ..Default::default()
+                        };
+                        for _fresh_then_cached in 0..2 {
+                            let run = resolve_run(&request).unwrap();
+                            let what = format!("{preset} {controller} {variant:?} {vehicle}");
+                            assert_eq!(run.scenario_json, round_trip.scenario_json, "{what}");
+                            assert_eq!(run.scenario_hash, round_trip.scenario_hash, "{what}");
+                            assert_eq!(run.label, round_trip.label, "{what}");
+                            assert_eq!(run.scenario.to_value(), round_trip.scenario.to_value());
+                        }
+                        resolved += 1;
+                    }
+                }
+            }
+        }
+        assert!(resolved >= 20, "{resolved} presets resolved");
+    }
+
+    #[test]
+    fn a_cached_preset_keeps_the_retention_of_each_request() {
+        let mut request = paper_request("pid");
+        request.trace = Some(TraceRetention::None);
+        assert_eq!(resolve_run(&request).unwrap().trace, TraceRetention::None);
+        request.trace = None;
+        assert_eq!(resolve_run(&request).unwrap().trace, TraceRetention::Full);
+        request.trace = Some(TraceRetention::Decimate(10));
+        assert_eq!(
+            resolve_run(&request).unwrap().trace,
+            TraceRetention::Decimate(10)
+        );
+    }
+
+    #[test]
+    fn an_unknown_preset_name_is_refused_every_time_not_cached() {
+        for _ in 0..2 {
+            let error = resolve_run(&paper_request("lqr")).unwrap_err();
+            assert_eq!(error.field(), Some("controller"), "{error}");
+        }
+        assert!(
+            PresetKey::of(&paper_request("lqr"))
+                .unwrap()
+                .resolved()
+                .is_none()
+        );
     }
 
     #[test]

@@ -67,12 +67,21 @@ impl Service {
         self.check_writable()?;
         let config = &self.inner.config;
         let max_points = config.max_trace_points;
-        let (request, resolved) = limits::blocking(move || {
-            let resolved = request::resolve_run(&request)?;
-            limits::check_trace_points(&resolved.scenario, max_points, "")?;
-            Ok((request, resolved))
-        })
-        .await?;
+        // A preset resolved before is only copied: no need of a blocking thread.
+        let (request, resolved) = match request::resolved_before(&request) {
+            Some(resolved) => {
+                limits::check_trace_points(&resolved.scenario, max_points, "")?;
+                (request, resolved)
+            }
+            None => {
+                limits::blocking(move || {
+                    let resolved = request::resolve_run(&request)?;
+                    limits::check_trace_points(&resolved.scenario, max_points, "")?;
+                    Ok((request, resolved))
+                })
+                .await?
+            }
+        };
         limits::check_stored_bytes(
             resolved.scenario_json.len(),
             config.max_request_stored_bytes,
