@@ -387,7 +387,8 @@ fn simulate(
 }
 
 /// The core's stop closure: records progress, publishes it every whole percent or
-/// [`PROGRESS_INTERVAL`], enforces the wall-time limit, and answers whether to stop.
+/// [`PROGRESS_INTERVAL`] while somebody watches ([`EventBus::has_watchers`]), enforces the
+/// wall-time limit, and answers whether to stop.
 fn progress_reporter<'a>(
     control: &'a RunControl,
     events: &'a EventBus,
@@ -403,7 +404,11 @@ fn progress_reporter<'a>(
             1.0
         };
         control.set_progress(fraction);
-        if fraction - last_published.0 >= 0.01 || last_published.1.elapsed() >= PROGRESS_INTERVAL {
+        // Nobody watching: no event to build (nor a clock to read for it).
+        if events.has_watchers()
+            && (fraction - last_published.0 >= 0.01
+                || last_published.1.elapsed() >= PROGRESS_INTERVAL)
+        {
             last_published = (fraction, Instant::now());
             events.publish(RunEvent {
                 id: run_id.to_string(),

@@ -62,7 +62,43 @@ impl EventBus {
         let _ = self.sender.send(event);
     }
 
+    /// Whether anybody receives events now: an SSE or `WatchRun` stream, or the relay to other
+    /// nodes on PostgreSQL. A watcher subscribes before it reads the stored state, so an event
+    /// nobody was subscribed for is one nobody could have missed; progress, published ~100
+    /// times a run, is only built when this holds.
+    pub fn has_watchers(&self) -> bool {
+        self.sender.receiver_count() > 0
+    }
+
     pub fn subscribe(&self) -> broadcast::Receiver<RunEvent> {
         self.sender.subscribe()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn progress(id: &str) -> RunEvent {
+        RunEvent {
+            id: id.into(),
+            status: RunStatus::Running,
+            outcome: None,
+            sim_time_s: 1.0,
+            duration_s: 70.0,
+            progress: 1.0 / 70.0,
+        }
+    }
+
+    #[test]
+    fn watchers_are_counted_while_subscribed() {
+        let bus = EventBus::new(8);
+        assert!(!bus.has_watchers());
+        let mut watcher = bus.subscribe();
+        assert!(bus.has_watchers());
+        bus.publish(progress("run-1"));
+        assert_eq!(watcher.try_recv().unwrap(), progress("run-1"));
+        drop(watcher);
+        assert!(!bus.has_watchers());
     }
 }
