@@ -22,10 +22,13 @@ pub const ENCODING: &str = "f64-polypredict-zigzag-shuffle8-zstd";
 /// 7001-row run touches one blob per channel, and long runs can still be read in ranges.
 pub const DEFAULT_CHUNK_ROWS: usize = 8192;
 
-/// zstd level. On the paper PID trace (its 30 stored channels, predicted and shuffled), level 1
-/// gives 425.3 kB in 3.0 ms, 3 gives 424.4 kB in 6.6 ms, -1 429.5 kB in 2.3 ms (measured under
-/// load, 2026-12-16): the predictor has done the work, so a faster level loses 0.2%.
-const ZSTD_LEVEL: i32 = 1;
+/// zstd level. On the paper PID trace (its 30 stored channels, predicted and shuffled;
+/// `cargo bench -p rovlab-server --bench trace_codec`, CPU time of one encode, 2026-12-17 under a
+/// load of ~11): level 1 gives 425.3 kB in 2.22 ms, -1 430.8 kB (+1.3 %) in 1.80 ms, -3 442.6 kB
+/// (+4.1 %) in 1.58 ms. The predictor has done most of the work; -1 is the cheaper trade, as the
+/// larger blobs cost the writer's page copies too. (A negative level changes the frames, not the
+/// format: blobs at any level decode alike.)
+const ZSTD_LEVEL: i32 = -1;
 
 /// Predictors: the order of the polynomial extrapolation from previous samples (0: none,
 /// 1: previous sample, 2: linear, 3: quadratic). Orders above 1 only pay off for smooth signals,
@@ -206,11 +209,16 @@ fn choose_and_shuffle_inline(values: &[f64], out: &mut [u8]) -> u8 {
     // The predictor whose residuals have the fewest significant bits compresses best. Estimating
     // that on a sample of rows is much cheaper than compressing with every predictor (and,
     // measured on the paper runs, within 2.5% of choosing by compressed size).
-    let order = (0..=MAX_ORDER)
-        .min_by_key(|&order| with_order!(order, probe_bits, values))
-        .expect("at least one predictor");
-    with_order!(order, shuffle_residuals, values, out);
-    order
+    // Plain loops, no closures: a closure is compiled for the CPU baseline, not for AVX2.
+    let mut best = (u64::MAX, 0);
+    for order in 0..=MAX_ORDER {
+        let bits = with_order!(order, probe_bits, values);
+        if bits < best.0 {
+            best = (bits, order);
+        }
+    }
+    with_order!(best.1, shuffle_residuals, values, out);
+    best.1
 }
 
 /// Significant bits of the residuals of the predictor of order `N` on the probe windows (see
@@ -219,24 +227,32 @@ fn choose_and_shuffle_inline(values: &[f64], out: &mut [u8]) -> u8 {
 #[inline(always)]
 fn probe_bits<const N: usize>(values: &[f64]) -> u64 {
     let mut words = [0u64; PROBE_WINDOW_ROWS];
-    let bits = |start: usize, words: &mut [u64]| {
-        residual_words::<N>(values, start, words);
-        words
-            .iter()
-            .map(|word| u64::from(64 - word.leading_zeros()))
-            .sum::<u64>()
-    };
     let n = values.len();
+    let mut bits = 0;
     if n <= PROBE_WINDOWS * PROBE_WINDOW_ROWS {
-        return (0..n)
-            .step_by(PROBE_WINDOW_ROWS)
-            .map(|start| bits(start, &mut words[..PROBE_WINDOW_ROWS.min(n - start)]))
-            .sum();
+        for start in (0..n).step_by(PROBE_WINDOW_ROWS) {
+            let rows = PROBE_WINDOW_ROWS.min(n - start);
+            bits += window_bits::<N>(values, start, &mut words[..rows]);
+        }
+    } else {
+        let last_start = n - PROBE_WINDOW_ROWS;
+        for window in 0..PROBE_WINDOWS {
+            let start = window * last_start / (PROBE_WINDOWS - 1);
+            bits += window_bits::<N>(values, start, &mut words);
+        }
     }
-    let last_start = n - PROBE_WINDOW_ROWS;
-    (0..PROBE_WINDOWS)
-        .map(|window| bits(window * last_start / (PROBE_WINDOWS - 1), &mut words))
-        .sum()
+    bits
+}
+
+/// Significant bits of the residuals of rows `start..start + words.len()` (`words` is scratch).
+#[inline(always)]
+fn window_bits<const N: usize>(values: &[f64], start: usize, words: &mut [u64]) -> u64 {
+    residual_words::<N>(values, start, words);
+    let mut bits = 0;
+    for word in words.iter() {
+        bits += u64::from(64 - word.leading_zeros());
+    }
+    bits
 }
 
 thread_local! {
@@ -280,7 +296,7 @@ pub fn decode_chunk(blob: &[u8], rows: usize) -> Result<Vec<f64>, CodecError> {
 fn predict(values: &[f64], i: usize, order: u8) -> f64 {
     let order = (order as usize).min(i);
     let mut prediction = 0.0;
-    for k in 1..=order {
+    for k in 1..order + 1 {
         prediction += EXTRAPOLATION[order][k] * values[i - k];
     }
     prediction
@@ -359,7 +375,9 @@ fn residual_words<const N: usize>(values: &[f64], start: usize, words: &mut [u64
     assert_eq!(history.len(), body.len() + N);
     for (j, word) in body.iter_mut().enumerate() {
         let mut prediction = 0.0;
-        for k in 1..=N {
+        // `1..N + 1`, not `1..=N`: an inclusive range kept this loop from unrolling (a third of
+        // the encoder's time in `perf`).
+        for k in 1..N + 1 {
             prediction += coefficients[k] * history[j + N - k];
         }
         *word = residual(history[j + N], prediction);
@@ -540,6 +558,25 @@ mod tests {
                 values
             ));
         }
+    }
+
+    /// Blobs stored before the level became negative (level 1 frames, the same format) decode
+    /// to the bit.
+    #[test]
+    fn blobs_compressed_at_the_former_level_decode_exactly() {
+        let values: Vec<f64> = (0..7001).map(|i| (i as f64 * 0.004).sin() * 0.3).collect();
+        let order = encode_chunk(&values)[0];
+        let mut blob = vec![order];
+        blob.extend(zstd::bulk::compress(&shuffled_residuals(&values, order), 1).unwrap());
+        assert_ne!(
+            blob,
+            encode_chunk(&values),
+            "a level 1 frame differs from the new one"
+        );
+        assert!(same_bits(
+            &decode_chunk(&blob, values.len()).unwrap(),
+            &values
+        ));
     }
 
     #[test]
