@@ -192,6 +192,13 @@ async fn bench() {
             samples.push(started.elapsed());
             assert!(!body.is_empty());
         }
+        // The first request of each format is reported on its own: it is the one that finds the
+        // readers' page caches cold for this route, and p99 of 20 is the slowest of them.
+        println!(
+            "  metric columns ({format}): first request {:.1} ms, the other 19 at most {:.1} ms",
+            samples[0].as_secs_f64() * 1e3,
+            samples[1..].iter().max().unwrap().as_secs_f64() * 1e3
+        );
         summary(
             &format!(
                 "metric columns of {} runs ({format})",
