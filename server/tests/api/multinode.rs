@@ -262,12 +262,14 @@ async fn wait_done(pool: &sqlx::PgPool, total: i64, timeout: Duration) {
     }
 }
 
-/// With namespaces: waits until the workers of `indices` hold connections to PostgreSQL from
-/// their namespaces' addresses (they reach it through their veth pairs, not loopback).
+/// With namespaces: waits until the workers of `indices` (`workers`, in that order) hold
+/// connections to PostgreSQL from their namespaces' addresses (they reach it through their veth
+/// pairs, not loopback). On a timeout it says which worker processes are still alive.
 async fn wait_connected_from_namespaces(
     pool: &sqlx::PgPool,
     placement: &Placement,
     indices: std::ops::Range<usize>,
+    workers: &mut [&mut Worker],
 ) {
     let Placement::Namespaces { subnet, .. } = placement else {
         return;
@@ -287,11 +289,21 @@ async fn wait_connected_from_namespaces(
         if connected == indices.len() as i64 {
             return;
         }
-        assert!(
-            Instant::now() < deadline,
-            "{connected} of the workers {indices:?} reached PostgreSQL from {}",
-            addresses.join(", ")
-        );
+        if Instant::now() >= deadline {
+            let alive: Vec<String> = workers
+                .iter_mut()
+                .map(|worker| match worker.node.0.try_wait() {
+                    Ok(None) => "running".to_string(),
+                    Ok(Some(status)) => format!("exited ({status})"),
+                    Err(error) => format!("unknown ({error})"),
+                })
+                .collect();
+            panic!(
+                "{connected} of the workers {indices:?} reached PostgreSQL from {} (processes: {})",
+                addresses.join(", "),
+                alive.join(", ")
+            );
+        }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
@@ -328,7 +340,8 @@ async fn two_replicas_and_three_workers_run_300_runs_exactly_once_through_kills(
         .enumerate()
         .map(|(index, name)| Some(worker_node(&placement, &url, name, index)))
         .collect();
-    wait_connected_from_namespaces(&pool, &placement, 0..3).await;
+    let mut started: Vec<&mut Worker> = workers.iter_mut().flatten().collect();
+    wait_connected_from_namespaces(&pool, &placement, 0..3, &mut started).await;
 
     // 300 runs, alternately to replica 0 and 1; run 151 (to replica 0) is watched on replica 1.
     let mut ids = Vec::new();
@@ -418,8 +431,8 @@ async fn two_replicas_and_three_workers_run_300_runs_exactly_once_through_kills(
     let mut third = workers[2].take().unwrap();
     unsafe { libc::kill(third.node.0.id() as i32, libc::SIGTERM) };
     assert!(third.node.0.wait().unwrap().success());
-    let _late = worker_node(&placement, &url, "w4", 3);
-    wait_connected_from_namespaces(&pool, &placement, 3..4).await;
+    let mut late = worker_node(&placement, &url, "w4", 3);
+    wait_connected_from_namespaces(&pool, &placement, 3..4, &mut [&mut late]).await;
     for index in 0..6 {
         let response = http
             .post(format!("{}/v1/runs", bases[index % 2]))
