@@ -13,6 +13,7 @@
 //! submitted (a running total the store keeps, not a count over the runs).
 //!
 //! `ROVLAB_BENCH_RUNS` (default 2000) sets the runs per retention; `ROVLAB_BENCH_QUICK=1` uses 400.
+//! `ROVLAB_BENCH_ONLY=full|every|metrics` runs only the retention whose name starts so (to profile one).
 //!
 //! On PostgreSQL when `ROVLAB_TEST_DATABASE` names a server's maintenance database (as
 //! `scripts/with-postgres` sets it; `WITH_POSTGRES_DURABLE=1` for its durable defaults): the
@@ -145,7 +146,11 @@ async fn bench() {
         ("full lossless traces", json!("full")),
         ("every 10th row", json!({"decimate": 10})),
         ("metrics only", json!("none")),
-    ] {
+    ]
+    .into_iter()
+    .filter(|(name, _)| {
+        std::env::var("ROVLAB_BENCH_ONLY").map_or(true, |only| name.starts_with(&only))
+    }) {
         let body = json!({"preset": "paper", "controller": "pid", "trace": trace});
         let before = bench.metrics().await;
         let done_before = bench.done().await;

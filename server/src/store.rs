@@ -756,9 +756,9 @@ impl SqliteStore {
     /// The named metrics of every run of an experiment, by run id, in one query: SI values, and
     /// the paper-unit ones too with `with_paper` (each a primary-key lookup). The runs are the
     /// outer loop (`CROSS JOIN`), and a run's metrics are read by primary key (`NOT INDEXED`),
-    /// where all of them are side by side: left to itself the planner walked
-    /// `metrics_by_name_run` over every run in the database (the 26 names of a table, 100 000
-    /// runs) and looked each one's experiment up: 1.7 s of CPU instead of 0.27 s in `sqlite3`.
+    /// where all of them are side by side: left to itself the planner had walked an index by
+    /// metric name over every run in the database (the 26 names of a table, 100 000 runs) and
+    /// looked each one's experiment up: 1.7 s of CPU instead of 0.27 s in `sqlite3`.
     pub async fn metrics_of_experiment(
         &self,
         experiment_id: &str,
@@ -1071,12 +1071,10 @@ fn metric_column_runs_sql(with_whole: bool) -> &'static str {
 
 /// The named metrics (both unit systems) of an experiment's runs, after `prefix` (empty, or
 /// `EXPLAIN QUERY PLAN `). `CROSS JOIN` keeps `runs` the outer loop (SQLite's documented way to
-/// fix the join order): left to itself the planner walked every run's metric of that name in the
-/// database and looked each one's experiment up, 1.7 s instead of 55 ms for 10 000 runs of an
-/// experiment among 100 000. The runs come from `runs_by_experiment_columns` (their ids are in
-/// it: no run row is read) and each metric from `metrics_by_name_run`, a whole key per lookup
-/// (both units are named): one metric of the experiment's runs is side by side there, where the
-/// primary key has a leaf page per run.
+/// fix the join order): the runs come from `runs_by_experiment_columns` (their ids are in it: no
+/// run row is read), then each run's metrics by primary key, where a run's rows are side by side.
+/// Migration `20261217061000` dropped the index by name and run that this read before: it cost
+/// every stored result ~42 leaf-page writes, for ~10-30 ms less on this query.
 fn experiment_metrics_query(
     prefix: &str,
     experiment_id: &str,
@@ -1085,8 +1083,7 @@ fn experiment_metrics_query(
 ) -> QueryBuilder<Sqlite> {
     let mut query = QueryBuilder::<Sqlite>::new(format!(
         "{prefix}SELECT m.run_id, m.units, m.name, m.value FROM runs r \
-         CROSS JOIN metrics m INDEXED BY metrics_by_name_run \
-         ON m.run_id = r.id WHERE r.experiment_id = "
+         CROSS JOIN metrics m ON m.run_id = r.id WHERE r.experiment_id = "
     ));
     query
         .push_bind(experiment_id.to_owned())

@@ -106,8 +106,8 @@ async fn every_list_filter_searches_an_index() {
     }
 
     // Metric columns of an experiment: its runs' ids from the experiment index, then each run's
-    // metrics by name and run (not every run's metric of that name, looked up by run); no table
-    // row is read.
+    // metrics by primary key (not every run's metric of that name, looked up by run); no run row
+    // is read.
     let plan = store
         .experiment_metrics_plan(
             &fixture.large_experiment_id,
@@ -123,9 +123,9 @@ async fn every_list_filter_searches_an_index() {
         "metric columns: runs of the experiment first, from the index alone: {text}"
     );
     assert!(
-        plan.iter().any(|step| step.starts_with(
-            "SEARCH m USING COVERING INDEX metrics_by_name_run (name=? AND units=? AND run_id=?)"
-        )),
+        plan.iter()
+            .any(|step| step
+                .starts_with("SEARCH m USING PRIMARY KEY (run_id=? AND units=? AND name=?)")),
         "metric columns: each metric by its whole key: {text}"
     );
     assert_eq!(plan.len(), 2, "metric columns: no other step: {text}");
