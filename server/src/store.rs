@@ -240,6 +240,9 @@ pub struct MetricColumnRun {
     /// `runs.seed`: the decimal digits of the scenario's u64 seed ([`seed_text`]).
     pub seed: Option<String>,
     pub whole_scenario: Option<String>,
+    /// The metrics asked for, one per name (see [`metric_columns_query`]); `None` where the run
+    /// has no such metric.
+    pub values: Vec<Option<f64>>,
 }
 
 /// What a trace holds, without its samples.
@@ -708,18 +711,23 @@ impl SqliteStore {
         )
     }
 
-    /// The runs of an experiment in position order, for metric columns; `with_whole` also reads
-    /// their scenarios as stored (patch, or whole), else no scenario text at all.
+    /// The runs of an experiment in position order with the named metrics, for metric columns
+    /// ([`metric_columns_query`]); `with_whole` also reads their scenarios as stored (patch, or
+    /// whole), else no scenario text at all.
     pub async fn metric_column_runs(
         &self,
         experiment_id: &str,
         with_whole: bool,
+        names: &[String],
+        paper: bool,
     ) -> DbResult<Vec<MetricColumnRun>> {
-        let rows = sqlx::query(metric_column_runs_sql(with_whole))
-            .bind(experiment_id)
+        let rows = metric_columns_query("", experiment_id, with_whole, names, paper)
+            .build()
             .fetch_all(&self.reader)
             .await?;
-        rows.iter().map(metric_column_run).collect()
+        rows.iter()
+            .map(|row| metric_column_run(row, names.len()))
+            .collect()
     }
 
     /// SQLite's plan for [`SqliteStore::metric_column_runs`] (for the query-plan test).
@@ -727,30 +735,19 @@ impl SqliteStore {
         &self,
         experiment_id: &str,
         with_whole: bool,
-    ) -> DbResult<Vec<String>> {
-        let sql = format!("EXPLAIN QUERY PLAN {}", metric_column_runs_sql(with_whole));
-        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(experiment_id)
-            .fetch_all(&self.reader)
-            .await?;
-        rows.iter().map(|row| row.try_get("detail")).collect()
-    }
-
-    /// The named metrics of every run of an experiment, SI and with `with_paper` paper units too:
-    /// `(run id, metric)`.
-    pub async fn experiment_metric_values(
-        &self,
-        experiment_id: &str,
         names: &[String],
-        with_paper: bool,
-    ) -> DbResult<Vec<(String, MetricRow)>> {
-        let names: Vec<&str> = names.iter().map(String::as_str).collect();
-        let units: &[&str] = if with_paper {
-            &["si", "paper"]
-        } else {
-            &["si"]
-        };
-        self.metrics_in_units(experiment_id, units, &names).await
+    ) -> DbResult<Vec<String>> {
+        let rows = metric_columns_query(
+            "EXPLAIN QUERY PLAN ",
+            experiment_id,
+            with_whole,
+            names,
+            false,
+        )
+        .build()
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter().map(|row| row.try_get("detail")).collect()
     }
 
     /// The named metrics of every run of an experiment, by run id, in one query: SI values, and
@@ -967,11 +964,15 @@ fn is_plain(experiment: Option<&NewExperiment>, run: &NewRun, options: &BatchOpt
         && (options.client.is_none() || options.max_per_client == 0)
 }
 
-pub(crate) fn metric_column_run<R: Row>(row: &R) -> DbResult<MetricColumnRun>
+/// A row of [`metric_columns_query`] with `names` metric columns.
+pub(crate) fn metric_column_run<R: Row>(row: &R, names: usize) -> DbResult<MetricColumnRun>
 where
     for<'r> String: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+    for<'r> f64: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
     for<'a> &'a str: sqlx::ColumnIndex<R>,
+    usize: sqlx::ColumnIndex<R>,
 {
+    let first_value = row.len() - names;
     Ok(MetricColumnRun {
         id: row.try_get("id")?,
         label: row.try_get("label")?,
@@ -981,6 +982,9 @@ where
         scenario_patch_json: row.try_get("scenario_patch_json")?,
         seed: row.try_get("seed")?,
         whole_scenario: row.try_get("whole_scenario")?,
+        values: (first_value..row.len())
+            .map(|i| row.try_get(i))
+            .collect::<Result<_, _>>()?,
     })
 }
 
@@ -1054,19 +1058,48 @@ pub(crate) fn push_trace(
     }
 }
 
-/// The runs of an experiment for its metric columns, in position order. Without the scenarios
-/// every column is in `runs_by_experiment_columns`, so no run row is read (a run's whole stored
-/// scenario makes its row ~3 kB: 10 000 of them did not fit a reader's page cache).
-fn metric_column_runs_sql(with_whole: bool) -> &'static str {
-    if with_whole {
-        "SELECT id, label, controller, status, tags_json, seed, scenario_patch_json, \
-           CASE WHEN scenario_patch_json IS NULL THEN scenario_json END AS whole_scenario \
-         FROM runs WHERE experiment_id = ? ORDER BY position, seq"
+/// After `prefix` (empty, or `EXPLAIN QUERY PLAN `), the runs of an experiment in position order
+/// for its metric columns, each with the named metrics as its last columns (`v0`, `v1`, ...):
+/// the SI value, or with `paper` the paper-unit one where the run has a paper row (SI stays the
+/// fallback for metrics without a paper figure, as Table 1 does). One query and one row per run:
+/// the metrics were a second query of a row per run and metric, and handing rows over (sqlx sends
+/// them one at a time from SQLite's connection thread) cost more than the lookups themselves.
+/// Without the scenarios every run column is in `runs_by_experiment_columns`, so no run row is
+/// read (a run's whole stored scenario makes its row ~3 kB: 10 000 of them did not fit a
+/// reader's page cache); each metric is one lookup of the primary key (run, units, name), where a
+/// run's metrics are side by side. The same SQL serves both backends.
+pub(crate) fn metric_columns_query<DB: sqlx::Database>(
+    prefix: &str,
+    experiment_id: &str,
+    with_whole: bool,
+    names: &[String],
+    paper: bool,
+) -> QueryBuilder<DB>
+where
+    for<'t> String: sqlx::Encode<'t, DB> + sqlx::Type<DB>,
+{
+    let mut query = QueryBuilder::<DB>::new(format!(
+        "{prefix}SELECT id, label, controller, status, tags_json, seed, "
+    ));
+    query.push(if with_whole {
+        "scenario_patch_json, \
+         CASE WHEN scenario_patch_json IS NULL THEN scenario_json END AS whole_scenario"
     } else {
-        "SELECT id, label, controller, status, tags_json, seed, \
-           NULL AS scenario_patch_json, NULL AS whole_scenario \
-         FROM runs WHERE experiment_id = ? ORDER BY position, seq"
+        "CAST(NULL AS TEXT) AS scenario_patch_json, CAST(NULL AS TEXT) AS whole_scenario"
+    });
+    let units = if paper { "('si', 'paper')" } else { "('si')" };
+    for (i, name) in names.iter().enumerate() {
+        query.push(format!(
+            ", (SELECT m.value FROM metrics m WHERE m.run_id = r.id AND m.units IN {units} \
+             AND m.name = "
+        ));
+        query.push_bind(name.clone());
+        query.push(format!(" ORDER BY m.units = 'paper' DESC LIMIT 1) AS v{i}"));
     }
+    query.push(" FROM runs r WHERE experiment_id = ");
+    query.push_bind(experiment_id.to_owned());
+    query.push(" ORDER BY position, seq");
+    query
 }
 
 /// The named metrics (both unit systems) of an experiment's runs, after `prefix` (empty, or

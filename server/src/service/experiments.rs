@@ -253,7 +253,12 @@ impl Service {
                 self.experiment_record(&id).await?;
                 // From the experiment's index alone: no run row (with its scenario) is read.
                 let mut runs = Vec::new();
-                for run in self.inner.store.metric_column_runs(&id, false).await? {
+                for run in self
+                    .inner
+                    .store
+                    .metric_column_runs(&id, false, &[], false)
+                    .await?
+                {
                     let status = run.status.parse().map_err(|_| {
                         ServiceError::Internal(format!("a run has the status {:?}", run.status))
                     })?;

@@ -235,7 +235,12 @@ impl Service {
         let runs = self
             .inner
             .store
-            .metric_column_runs(&request.experiment_id, !drawn_paths.is_empty())
+            .metric_column_runs(
+                &request.experiment_id,
+                !drawn_paths.is_empty(),
+                &names,
+                units == Units::Paper,
+            )
             .await?;
         let mut rows = Vec::with_capacity(runs.len());
         for run in runs {
@@ -256,63 +261,19 @@ impl Service {
                 tags: serde_json::from_str(&tags).unwrap_or_default(),
                 seed: run.seed.as_deref().and_then(|seed| seed.parse().ok()),
                 drawn: scenario.numbers_at(&drawn_paths),
-                values: vec![None; names.len()],
+                values: run
+                    .values
+                    .into_iter()
+                    .map(|value| value.filter(|v| v.is_finite()))
+                    .collect(),
             });
         }
-        self.fill_metric_values(&request.experiment_id, units, &names, &mut rows)
-            .await?;
         Ok(MetricColumns {
             experiment_id: request.experiment_id,
             units,
             names,
             rows,
         })
-    }
-
-    /// Reads the metric values of the experiment's runs into `rows` (in the same order as the run
-    /// query). Paper units fall back to SI for metrics without a paper figure, as Table 1 does.
-    async fn fill_metric_values(
-        &self,
-        experiment_id: &str,
-        units: Units,
-        names: &[String],
-        rows: &mut [MetricRunRow],
-    ) -> Result<(), ServiceError> {
-        let index: std::collections::HashMap<String, usize> = rows
-            .iter()
-            .enumerate()
-            .map(|(i, row)| (row.id.clone(), i))
-            .collect();
-        let values = self
-            .inner
-            .store
-            .experiment_metric_values(experiment_id, names, units == Units::Paper)
-            .await?;
-        let column: std::collections::HashMap<&str, usize> = names
-            .iter()
-            .enumerate()
-            .map(|(i, name)| (name.as_str(), i))
-            .collect();
-        // SI values first; in paper units the paper values then override them (SI stays the
-        // fallback for metrics without a paper figure).
-        let passes: &[&str] = if units == Units::Paper {
-            &["si", "paper"]
-        } else {
-            &["si"]
-        };
-        for &pass in passes {
-            for (run_id, metric) in &values {
-                if (if metric.paper { "paper" } else { "si" }) != pass {
-                    continue;
-                }
-                if let (Some(&row), Some(&col)) =
-                    (index.get(run_id), column.get(metric.name.as_str()))
-                {
-                    rows[row].values[col] = metric.value.filter(|v| v.is_finite());
-                }
-            }
-        }
-        Ok(())
     }
 }
 

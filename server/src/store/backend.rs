@@ -128,11 +128,12 @@ impl Store {
         &self,
         experiment_id: &str,
         with_whole: bool,
+        names: &[String],
     ) -> DbResult<Vec<String>> {
         match self {
             Store::Sqlite(store) => {
                 store
-                    .metric_column_runs_plan(experiment_id, with_whole)
+                    .metric_column_runs_plan(experiment_id, with_whole, names)
                     .await
             }
             Store::Postgres(_) => Err(sqlx::Error::Protocol(
@@ -216,10 +217,9 @@ forward! {
     fn experiment_metrics(&self, experiment_id: &str, names: &[&str]) -> DbResult<Vec<(String, MetricRow)>>;
     /// The base scenario of a batch's runs (JSON), if the experiment has one.
     fn experiment_base_scenario(&self, id: &str) -> DbResult<Option<String>>;
-    /// The runs of an experiment in position order, for metric columns.
-    fn metric_column_runs(&self, experiment_id: &str, with_whole: bool) -> DbResult<Vec<MetricColumnRun>>;
-    /// The named metrics of every run of an experiment: SI, and paper units with `with_paper`.
-    fn experiment_metric_values(&self, experiment_id: &str, names: &[String], with_paper: bool) -> DbResult<Vec<(String, MetricRow)>>;
+    /// The runs of an experiment in position order with the named metrics (SI, or paper units
+    /// where a run has them with `paper`), for metric columns.
+    fn metric_column_runs(&self, experiment_id: &str, with_whole: bool, names: &[String], paper: bool) -> DbResult<Vec<MetricColumnRun>>;
     /// The metrics of every run of an experiment, by run id: SI, and paper units with `with_paper`.
     fn metrics_of_experiment(&self, experiment_id: &str, names: &[String], with_paper: bool) -> DbResult<std::collections::HashMap<String, Vec<MetricRow>>>;
     fn trace_info(&self, run_id: &str) -> DbResult<Option<TraceInfo>>;

@@ -388,21 +388,19 @@ impl PgStore {
         &self,
         experiment_id: &str,
         with_whole: bool,
+        names: &[String],
+        paper: bool,
     ) -> DbResult<Vec<MetricColumnRun>> {
-        let rows = sqlx::query(
-            "SELECT id, label, controller, status, tags_json, seed, \
-               CASE WHEN $1 THEN scenario_patch_json END AS scenario_patch_json, \
-               CASE WHEN scenario_patch_json IS NULL AND $1 THEN scenario_json END AS whole_scenario \
-             FROM runs WHERE experiment_id = $2 ORDER BY position, seq",
-        )
-        .bind(with_whole)
-        .bind(experiment_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(super::metric_column_run).collect()
+        let rows = super::metric_columns_query("", experiment_id, with_whole, names, paper)
+            .build()
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|row| super::metric_column_run(row, names.len()))
+            .collect()
     }
 
-    pub async fn experiment_metric_values(
+    async fn experiment_metric_values(
         &self,
         experiment_id: &str,
         names: &[String],

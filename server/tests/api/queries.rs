@@ -105,9 +105,8 @@ async fn every_list_filter_searches_an_index() {
         );
     }
 
-    // Metric columns of an experiment: its runs' ids from the experiment index, then each run's
-    // metrics by primary key (not every run's metric of that name, looked up by run); no run row
-    // is read.
+    // A comparison table's metrics: the experiment's runs from the experiment index, then each
+    // run's metrics by primary key (not every run's metric of that name, looked up by run).
     let plan = store
         .experiment_metrics_plan(
             &fixture.large_experiment_id,
@@ -120,35 +119,57 @@ async fn every_list_filter_searches_an_index() {
         plan.first().is_some_and(
             |step| step.starts_with("SEARCH r USING COVERING INDEX runs_by_experiment_columns")
         ),
-        "metric columns: runs of the experiment first, from the index alone: {text}"
+        "table metrics: runs of the experiment first, from the index alone: {text}"
     );
     assert!(
         plan.iter()
             .any(|step| step
                 .starts_with("SEARCH m USING PRIMARY KEY (run_id=? AND units=? AND name=?)")),
-        "metric columns: each metric by its whole key: {text}"
+        "table metrics: each metric by its whole key: {text}"
     );
-    assert_eq!(plan.len(), 2, "metric columns: no other step: {text}");
-    // The runs' own columns come from the index too (no run row with its scenario is read),
-    // in position order without a sort; with the scenarios (drawn parameters) the rows are read.
-    let runs = store
-        .metric_column_runs_plan(&fixture.large_experiment_id, false)
-        .await
-        .unwrap();
-    assert_eq!(
-        runs,
-        ["SEARCH runs USING COVERING INDEX runs_by_experiment_columns (experiment_id=?)"],
-        "metric column runs"
-    );
-    let whole = store
-        .metric_column_runs_plan(&fixture.large_experiment_id, true)
-        .await
-        .unwrap();
-    assert_eq!(
-        whole,
-        ["SEARCH runs USING INDEX runs_by_experiment_columns (experiment_id=?)"],
-        "metric column runs with their scenarios"
-    );
+    assert_eq!(plan.len(), 2, "table metrics: no other step: {text}");
+    // Metric columns: one query, a row per run. The runs' own columns come from the index alone
+    // (no run row with its scenario is read), in position order without a sort, and each named
+    // metric is a lookup of the primary key; with the scenarios (drawn parameters) the run rows
+    // are read.
+    let names = ["rmse_z".to_string(), "rms_thrust_rate_4".to_string()];
+    let metric_lookup = "SEARCH m USING PRIMARY KEY (run_id=? AND units=? AND name=?)";
+    for (with_whole, runs) in [
+        (
+            false,
+            "SEARCH r USING COVERING INDEX runs_by_experiment_columns (experiment_id=?)",
+        ),
+        (
+            true,
+            "SEARCH r USING INDEX runs_by_experiment_columns (experiment_id=?)",
+        ),
+    ] {
+        let plan = store
+            .metric_column_runs_plan(&fixture.large_experiment_id, with_whole, &names)
+            .await
+            .unwrap();
+        let text = plan.join("; ");
+        assert_eq!(
+            plan.first().map(String::as_str),
+            Some(runs),
+            "metric columns: {text}"
+        );
+        let lookups = plan
+            .iter()
+            .filter(|step| step.starts_with(metric_lookup))
+            .count();
+        assert_eq!(
+            lookups,
+            names.len(),
+            "metric columns: a lookup per name: {text}"
+        );
+        assert!(
+            plan.iter().all(|step| step == runs
+                || step.starts_with(metric_lookup)
+                || step.starts_with("CORRELATED SCALAR SUBQUERY")),
+            "metric columns: no scan, sort or other step: {text}"
+        );
+    }
 
     // The fixture is what its spec says.
     let count = |filter: RunFilter| {
