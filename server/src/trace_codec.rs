@@ -25,10 +25,13 @@ pub const DEFAULT_CHUNK_ROWS: usize = 8192;
 /// zstd level. On the paper PID trace (its 30 stored channels, predicted and shuffled;
 /// `cargo bench -p rovlab-server --bench trace_codec`, CPU time of one encode, 2026-12-17 under a
 /// load of ~11): level 1 gives 425.3 kB in 2.22 ms, -1 430.8 kB (+1.3 %) in 1.80 ms, -3 442.6 kB
-/// (+4.1 %) in 1.58 ms. The predictor has done most of the work; -1 is the cheaper trade, as the
-/// larger blobs cost the writer's page copies too. (A negative level changes the frames, not the
-/// format: blobs at any level decode alike.)
-const ZSTD_LEVEL: i32 = -1;
+/// (+4.1 %) in 1.58 ms. The predictor has done most of the work. Level -1 was the trade while the
+/// blobs went through SQLite's WAL and checkpoint (each byte copied twice on the writer's
+/// thread); since a trace is a file written once by the worker (`store::trace_files`), -3 is:
+/// at 06:45 under a load of ~3, two runs each, -1 1.77 / 1.80 ms, -3 1.55 / 1.53 ms, -5 1.67 /
+/// 1.36 ms (454.4 kB, noisier). (A negative level changes the frames, not the format: blobs at
+/// any level decode alike.)
+const ZSTD_LEVEL: i32 = -3;
 
 /// Predictors: the order of the polynomial extrapolation from previous samples (0: none,
 /// 1: previous sample, 2: linear, 3: quadratic). Orders above 1 only pay off for smooth signals,
