@@ -142,14 +142,19 @@ fn log_access(config: &Config, tokens: &Tokens) {
 /// Opens the store, returns leases that expired while the server was down, and builds the
 /// service on it.
 async fn open_service(config: &Config) -> anyhow::Result<Service> {
-    let store = Store::open(&config.database, config.read_connections)
-        .await
-        .with_context(|| {
-            format!(
-                "opening the database {}",
-                crate::store::Location::parse(&config.database).redacted()
-            )
-        })?;
+    let location = crate::store::Location::parse(&config.database);
+    let store = Store::open_with_traces(
+        &location,
+        config.read_connections,
+        config.trace_dir.as_deref(),
+    )
+    .await
+    .with_context(|| {
+        format!(
+            "opening the database {}",
+            crate::store::Location::parse(&config.database).redacted()
+        )
+    })?;
     let reaped = queue::reap_expired(&store, config.max_attempts)
         .await
         .context("re-queueing expired leases")?;
@@ -158,6 +163,17 @@ async fn open_service(config: &Config) -> anyhow::Result<Service> {
             requeued = reaped.requeued.len(),
             failed = reaped.failed.len(),
             "expired leases returned at start-up"
+        );
+    }
+    // No worker runs yet: a trace file no row names is an orphan of a crash (see `trace_files`).
+    let orphans = store
+        .sweep_trace_files()
+        .await
+        .context("removing orphaned trace files")?;
+    if orphans > 0 {
+        info!(
+            orphans,
+            "trace files no stored trace names removed at start-up"
         );
     }
     let service = Service::new(store, config.clone());

@@ -28,6 +28,12 @@ pub struct Config {
     #[arg(long, env = "ROVLAB_DATABASE", default_value = "rovlab.db")]
     pub database: PathBuf,
 
+    /// Where a SQLite store keeps the chunk bytes of stored traces, one file per trace (default:
+    /// `<database>.traces` beside the database file). Back it up with the database (docs/DEPLOY.md).
+    /// PostgreSQL keeps them in its rows.
+    #[arg(long, env = "ROVLAB_TRACE_DIR")]
+    pub trace_dir: Option<PathBuf>,
+
     /// Simulation worker threads (default: one per core); 0 serves the API only, for replicas
     /// whose runs execute on worker nodes (`rovlab-server worker`).
     #[arg(long, env = "ROVLAB_WORKERS", default_value_t = cores())]
@@ -271,6 +277,9 @@ pub struct MigrateStore {
     /// The SQLite store to copy from (read only).
     #[arg(long)]
     pub from: PathBuf,
+    /// The trace directory of the SQLite store, when not the default `<from>.traces`.
+    #[arg(long)]
+    pub from_trace_dir: Option<PathBuf>,
     /// The empty PostgreSQL store to copy into (`postgres://...`).
     #[arg(long)]
     pub to: PathBuf,

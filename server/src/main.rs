@@ -31,7 +31,12 @@ async fn main() -> anyhow::Result<()> {
                 .await
         }
         Some(Role::MigrateStore(migrate)) => {
-            rovlab_server::migrate_store::run(&migrate.from, &migrate.to).await
+            rovlab_server::migrate_store::run(
+                &migrate.from,
+                migrate.from_trace_dir.as_deref(),
+                &migrate.to,
+            )
+            .await
         }
     }
 }

@@ -3,7 +3,8 @@
 //! tokens stay valid), tag, metric, trace, chunk, series and attempt is copied in one PostgreSQL
 //! transaction (all or nothing: a failed copy leaves the target empty, and it can be run again),
 //! into a target that must hold no runs or experiments yet. Then both stores are compared: the
-//! rows of every table, and a SHA-256 of every run's trace chunks.
+//! rows of every table, and a SHA-256 of every run's trace chunks. Chunks whose bytes are in the
+//! SQLite store's trace files (`store/trace_files.rs`) are read from them into PostgreSQL's rows.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -15,7 +16,9 @@ use sqlx::postgres::PgPool;
 use sqlx::sqlite::{SqliteConnectOptions, SqlitePool, SqliteRow};
 use sqlx::{Postgres, QueryBuilder, Row};
 
-use crate::store::{Location, Store};
+use crate::store::{
+    ChunkRow, Location, Store, StoredChunk, TraceFiles, default_trace_dir, read_chunks,
+};
 
 /// The tables copied, parents before children (foreign keys).
 const TABLES: [&str; 8] = [
@@ -38,9 +41,16 @@ pub struct Copied {
     pub traces_checked: usize,
 }
 
-/// Runs the command: copies, verifies, and prints what it did.
-pub async fn run(from: &Path, to: &Path) -> anyhow::Result<()> {
-    let copied = migrate(from, to).await?;
+/// The chunks of the SQLite store with their bytes, in (run, channel, chunk) order.
+const SQLITE_CHUNKS: &str = "SELECT c.run_id, c.channel, c.chunk, c.first_row, c.row_count, c.data, \
+     c.data_offset, c.data_length, t.file FROM trace_chunks c JOIN traces t ON t.run_id = c.run_id \
+     ORDER BY c.run_id, c.channel, c.chunk";
+
+/// Runs the command: copies, verifies, and prints what it did. `from_traces` is the SQLite
+/// store's trace directory when it is not the default one beside it.
+pub async fn run(from: &Path, from_traces: Option<&Path>, to: &Path) -> anyhow::Result<()> {
+    let default = default_trace_dir(from);
+    let copied = migrate_with_traces(from, from_traces.unwrap_or(&default), to).await?;
     for (table, rows) in &copied.rows {
         println!("{table}: {rows} rows copied and counted on both sides");
     }
@@ -51,8 +61,18 @@ pub async fn run(from: &Path, to: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Copies the SQLite store at `from` into the empty PostgreSQL store at `to` and verifies it.
+/// Copies the SQLite store at `from` (its trace files in the default directory beside it) into
+/// the empty PostgreSQL store at `to` and verifies it.
 pub async fn migrate(from: &Path, to: &Path) -> anyhow::Result<Copied> {
+    migrate_with_traces(from, &default_trace_dir(from), to).await
+}
+
+/// [`migrate`] with the SQLite store's trace files under `from_traces`.
+pub async fn migrate_with_traces(
+    from: &Path,
+    from_traces: &Path,
+    to: &Path,
+) -> anyhow::Result<Copied> {
     let Location::Postgres(url) = Location::parse(to) else {
         bail!("--to must be a postgres:// URL (got {})", to.display());
     };
@@ -85,8 +105,9 @@ pub async fn migrate(from: &Path, to: &Path) -> anyhow::Result<Copied> {
              copies into an empty one only"
         );
     }
-    copy_all(&source, &target).await?;
-    let copied = verify(&source, &target).await?;
+    let files = TraceFiles::new(from_traces.to_path_buf());
+    copy_all(&source, &files, &target).await?;
+    let copied = verify(&source, &files, &target).await?;
     source.close().await;
     target.close().await;
     Ok(copied)
@@ -127,9 +148,13 @@ async fn columns(target: &PgPool, table: &str) -> anyhow::Result<Vec<(String, Ki
         .collect()
 }
 
-async fn copy_all(source: &SqlitePool, target: &PgPool) -> anyhow::Result<()> {
+async fn copy_all(source: &SqlitePool, files: &TraceFiles, target: &PgPool) -> anyhow::Result<()> {
     let mut tx = target.begin().await?;
     for table in TABLES {
+        if table == "trace_chunks" {
+            copy_chunks(source, files, &mut tx).await?;
+            continue;
+        }
         let columns = columns(target, table).await?;
         let names: Vec<&str> = columns.iter().map(|(name, _)| name.as_str()).collect();
         let list = names.join(", ");
@@ -157,6 +182,56 @@ async fn copy_all(source: &SqlitePool, target: &PgPool) -> anyhow::Result<()> {
     }
     tx.commit().await?;
     Ok(())
+}
+
+/// Copies every chunk, its bytes read from the row or from its trace's file.
+async fn copy_chunks(
+    source: &SqlitePool,
+    files: &TraceFiles,
+    tx: &mut sqlx::PgConnection,
+) -> anyhow::Result<()> {
+    let mut rows = sqlx::query(SQLITE_CHUNKS).fetch(source);
+    while let Some(batch) = next_chunks(&mut rows, files).await? {
+        let mut insert = QueryBuilder::<Postgres>::new(
+            "INSERT INTO trace_chunks (run_id, channel, chunk, first_row, row_count, data) ",
+        );
+        insert.push_values(batch, |mut values, (run_id, chunk)| {
+            values
+                .push_bind(run_id)
+                .push_bind(chunk.channel as i64)
+                .push_bind(chunk.chunk as i64)
+                .push_bind(chunk.first_row as i64)
+                .push_bind(chunk.rows as i64)
+                .push_bind(chunk.data);
+        });
+        insert
+            .build()
+            .execute(&mut *tx)
+            .await
+            .context("copying into trace_chunks")?;
+    }
+    Ok(())
+}
+
+/// The next [`BATCH_ROWS`] chunks of [`SQLITE_CHUNKS`] with their bytes; `None` at the end.
+async fn next_chunks(
+    rows: &mut (impl futures::Stream<Item = Result<SqliteRow, sqlx::Error>> + Unpin),
+    files: &TraceFiles,
+) -> anyhow::Result<Option<Vec<(String, ChunkRow)>>> {
+    let mut runs = Vec::with_capacity(BATCH_ROWS);
+    let mut chunks = Vec::with_capacity(BATCH_ROWS);
+    while let Some(row) = rows.try_next().await? {
+        runs.push(row.try_get::<String, _>("run_id")?);
+        chunks.push(StoredChunk::from_row(&row)?);
+        if chunks.len() == BATCH_ROWS {
+            break;
+        }
+    }
+    if chunks.is_empty() {
+        return Ok(None);
+    }
+    let chunks = read_chunks(files, chunks).context("reading the SQLite store's trace files")?;
+    Ok(Some(runs.into_iter().zip(chunks).collect()))
 }
 
 async fn insert(
@@ -211,7 +286,11 @@ async fn insert(
 }
 
 /// Counts every table on both sides and compares each run's trace checksum.
-async fn verify(source: &SqlitePool, target: &PgPool) -> anyhow::Result<Copied> {
+async fn verify(
+    source: &SqlitePool,
+    files: &TraceFiles,
+    target: &PgPool,
+) -> anyhow::Result<Copied> {
     let mut rows = Vec::new();
     for table in TABLES {
         let sql = format!("SELECT COUNT(*) FROM {table}");
@@ -226,10 +305,30 @@ async fn verify(source: &SqlitePool, target: &PgPool) -> anyhow::Result<Copied> 
         }
         rows.push((table.to_string(), to));
     }
-    let sql = "SELECT run_id, channel, chunk, first_row, row_count, data FROM trace_chunks \
-               ORDER BY run_id, channel, chunk";
-    let from = checksums(sqlx::query(sql).fetch(source)).await?;
-    let to = checksums(sqlx::query(sql).fetch(target)).await?;
+    let mut from = Checksums::default();
+    let mut source_rows = sqlx::query(SQLITE_CHUNKS).fetch(source);
+    while let Some(batch) = next_chunks(&mut source_rows, files).await? {
+        for (run, chunk) in &batch {
+            from.add(run, chunk);
+        }
+    }
+    let mut to = Checksums::default();
+    let mut target_rows = sqlx::query(
+        "SELECT run_id, channel, chunk, first_row, row_count, data FROM trace_chunks \
+         ORDER BY run_id, channel, chunk",
+    )
+    .fetch(target);
+    while let Some(row) = target_rows.try_next().await? {
+        let chunk = ChunkRow {
+            channel: row.try_get::<i64, _>("channel")? as usize,
+            chunk: row.try_get::<i64, _>("chunk")? as usize,
+            first_row: row.try_get::<i64, _>("first_row")? as usize,
+            rows: row.try_get::<i64, _>("row_count")? as usize,
+            data: row.try_get("data")?,
+        };
+        to.add(&row.try_get::<String, _>("run_id")?, &chunk);
+    }
+    let (from, to) = (from.finish(), to.finish());
     if from != to {
         let differing = from
             .iter()
@@ -245,29 +344,24 @@ async fn verify(source: &SqlitePool, target: &PgPool) -> anyhow::Result<Copied> 
     })
 }
 
-/// SHA-256 of each run's chunks (position and bytes), read in (channel, chunk) order per run.
-async fn checksums<R: Row>(
-    mut rows: impl futures::Stream<Item = Result<R, sqlx::Error>> + Unpin,
-) -> anyhow::Result<BTreeMap<String, Vec<u8>>>
-where
-    for<'r> String: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
-    for<'r> i64: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
-    for<'r> Vec<u8>: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
-    for<'a> &'a str: sqlx::ColumnIndex<R>,
-{
-    let mut sums: BTreeMap<String, Sha256> = BTreeMap::new();
-    while let Some(row) = rows.try_next().await? {
-        let run: String = row.try_get("run_id")?;
-        let hasher = sums.entry(run).or_default();
-        for column in ["channel", "chunk", "first_row", "row_count"] {
-            hasher.update(row.try_get::<i64, _>(column)?.to_le_bytes());
+/// SHA-256 of each run's chunks (position and bytes), fed in (channel, chunk) order per run.
+#[derive(Default)]
+struct Checksums(BTreeMap<String, Sha256>);
+
+impl Checksums {
+    fn add(&mut self, run: &str, chunk: &ChunkRow) {
+        let hasher = self.0.entry(run.to_string()).or_default();
+        for value in [chunk.channel, chunk.chunk, chunk.first_row, chunk.rows] {
+            hasher.update((value as i64).to_le_bytes());
         }
-        let data: Vec<u8> = row.try_get("data")?;
-        hasher.update((data.len() as u64).to_le_bytes());
-        hasher.update(&data);
+        hasher.update((chunk.data.len() as u64).to_le_bytes());
+        hasher.update(&chunk.data);
     }
-    Ok(sums
-        .into_iter()
-        .map(|(run, hasher)| (run, hasher.finalize().to_vec()))
-        .collect())
+
+    fn finish(self) -> BTreeMap<String, Vec<u8>> {
+        self.0
+            .into_iter()
+            .map(|(run, hasher)| (run, hasher.finalize().to_vec()))
+            .collect()
+    }
 }

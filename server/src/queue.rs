@@ -8,6 +8,7 @@
 //! results: a run's results are written once, by the holder of its current claim, in the same
 //! transaction that ends it (and the primary keys of `metrics` and `traces` forbid a second copy).
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use sqlx::Row;
@@ -15,7 +16,8 @@ use sqlx::Row;
 use crate::clock::{new_id, now_ms};
 use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::store::{
-    DbResult, MetricRow, NewRun, Store, controller_key, push_trace, trace_retention,
+    DbResult, MetricRow, NewRun, Store, TraceFiles, controller_key, file_bytes, file_name,
+    push_trace, trace_retention,
 };
 use crate::trace_codec::{self, EncodedTrace};
 
@@ -286,15 +288,74 @@ pub async fn finish(store: &Store, claim: &Claim, finished: &FinishedRun) -> DbR
 /// Ends several claimed runs and stores their results in one transaction (a group commit: one
 /// `BEGIN IMMEDIATE` and one WAL commit for all). Per run, true when stored; false (nothing
 /// written for it) when its claim is no longer current. An error stores none of them.
+///
+/// On SQLite each trace's chunks are in a file of its own ([`write_trace_file`]), durable before
+/// the transaction that names it commits: one a caller has not written yet is written here (on
+/// this thread); the file of a result whose claim is no longer current is removed.
 pub async fn finish_many(store: &Store, results: &[(&Claim, &FinishedRun)]) -> DbResult<Vec<bool>> {
     sqlite_or!(store, pg => pg.finish_many(results));
+    for (claim, finished) in results {
+        if let Some(trace) = &finished.trace {
+            ensure_trace_file(store.trace_files(), claim, trace)?;
+        }
+    }
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
     let mut stored = Vec::with_capacity(results.len());
     for (claim, finished) in results {
         stored.push(write_finished(&mut tx, claim, finished).await?);
     }
     tx.commit().await?;
+    let discarded: Vec<String> = results
+        .iter()
+        .zip(&stored)
+        .filter(|((_, finished), stored)| !**stored && finished.trace.is_some())
+        .map(|((claim, _), _)| trace_file_of(claim))
+        .collect();
+    store.remove_trace_files(discarded).await;
     Ok(stored)
+}
+
+/// The file of the trace `claim`'s attempt stores.
+fn trace_file_of(claim: &Claim) -> String {
+    file_name(&claim.run_id, &claim.token)
+}
+
+/// Writes `trace`'s file unless it is already written whole.
+fn ensure_trace_file(files: &TraceFiles, claim: &Claim, trace: &EncodedTrace) -> DbResult<()> {
+    let file = trace_file_of(claim);
+    if !files.is_written(&file, file_bytes(trace)) {
+        files.write(&file, trace)?;
+    }
+    Ok(())
+}
+
+/// Removes the trace file an attempt wrote for a result it will not store (its claim was lost).
+pub async fn remove_trace_file(store: &Store, claim: &Claim) {
+    if let Store::Sqlite(store) = store {
+        store.remove_trace_files(vec![trace_file_of(claim)]).await;
+    }
+}
+
+/// Writes the file of a finished run's trace durably (SQLite; nothing to do on PostgreSQL or
+/// without a trace), on a blocking thread: workers call it before handing the result to the
+/// group commit, so neither the file's writing nor its fsync is the writer's. A failure is an
+/// I/O error, a storage fault like a refused SQL write (the result is kept and retried).
+pub async fn write_trace_file(
+    store: &Store,
+    claim: &Arc<Claim>,
+    finished: &Arc<FinishedRun>,
+) -> DbResult<()> {
+    let (Store::Sqlite(store), Some(_)) = (store, &finished.trace) else {
+        return Ok(());
+    };
+    let files = store.trace_files().clone();
+    let (claim, finished) = (claim.clone(), finished.clone());
+    tokio::task::spawn_blocking(move || {
+        let trace = finished.trace.as_ref().expect("checked above");
+        ensure_trace_file(&files, &claim, trace)
+    })
+    .await
+    .map_err(|error| sqlx::Error::Io(std::io::Error::other(error)))?
 }
 
 /// Ends one run inside the caller's transaction, when `claim` still holds it.
@@ -323,7 +384,7 @@ async fn write_finished(
     if updated != 1 {
         return Ok(false);
     }
-    if let Some(mut rows) = result_rows(&claim.run_id, finished) {
+    if let Some(mut rows) = result_rows(claim, finished) {
         rows.build().execute(&mut *tx).await?;
     }
     Ok(true)
@@ -332,7 +393,8 @@ async fn write_finished(
 /// The statements that store a run's metrics, trace and series, as one script (one trip to the
 /// writer connection's thread, where a statement each was one trip each); `None` when there is
 /// nothing to store. Multi-row INSERTs: 200 metrics and 100 chunks a statement.
-fn result_rows(run_id: &str, finished: &FinishedRun) -> Option<sqlx::QueryBuilder<sqlx::Sqlite>> {
+fn result_rows(claim: &Claim, finished: &FinishedRun) -> Option<sqlx::QueryBuilder<sqlx::Sqlite>> {
+    let run_id = claim.run_id.as_str();
     if finished.metrics.is_empty() && finished.trace.is_none() && finished.series.is_empty() {
         return None;
     }
@@ -354,6 +416,7 @@ fn result_rows(run_id: &str, finished: &FinishedRun) -> Option<sqlx::QueryBuilde
             trace,
             trace_codec::ENCODING,
             finished.trace_decimation,
+            &trace_file_of(claim),
         );
     }
     if !finished.series.is_empty() {

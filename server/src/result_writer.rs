@@ -32,6 +32,7 @@ struct Pending {
 #[derive(Clone)]
 pub struct ResultWriter {
     sender: mpsc::Sender<Pending>,
+    store: Store,
 }
 
 impl ResultWriter {
@@ -39,12 +40,19 @@ impl ResultWriter {
     /// the last group is stored.
     pub fn new(store: Store) -> (ResultWriter, impl Future<Output = ()> + Send + 'static) {
         let (sender, receiver) = mpsc::channel(4 * MAX_GROUP);
-        (ResultWriter { sender }, write_groups(store, receiver))
+        let handle = ResultWriter {
+            sender,
+            store: store.clone(),
+        };
+        (handle, write_groups(store, receiver))
     }
 
     /// Stores a finished run (see [`queue::finish`]): true when stored, false when its claim
-    /// was no longer current.
+    /// was no longer current. Its trace file (SQLite) is written and fsynced first, by the caller's
+    /// task on a blocking thread ([`queue::write_trace_file`]): the group's transaction then only
+    /// names files already durable, and the writer never waits for a file.
     pub async fn store(&self, claim: Arc<Claim>, finished: Arc<FinishedRun>) -> DbResult<bool> {
+        queue::write_trace_file(&self.store, &claim, &finished).await?;
         let (reply, answer) = oneshot::channel();
         let pending = Pending {
             claim,

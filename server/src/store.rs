@@ -30,12 +30,16 @@ mod postgres_edits;
 mod postgres_queue;
 mod probe;
 mod rows;
+mod trace_files;
 pub use backend::{Location, Store};
 pub use edits::{DeletedRun, Patch};
 pub use maintenance::{JOURNAL_SIZE_LIMIT_BYTES, Maintenance, WAL_RESTART_BYTES, wal_path};
 pub use postgres::PgStore;
 pub use postgres_queue::QUEUED_CHANNEL;
 use rows::{experiment_from_row, list_runs_query, metric_from_row, run_from_row, whole_scenario};
+pub use trace_files::{
+    TraceFiles, default_trace_dir, directory_bytes, file_bytes, file_name, layout,
+};
 
 pub type DbResult<T> = Result<T, sqlx::Error>;
 
@@ -48,6 +52,8 @@ pub struct SqliteStore {
     reader: SqlitePool,
     checkpointer: SqlitePool,
     health: std::sync::Arc<StorageHealth>,
+    /// Where the chunk bytes of stored traces are (`trace_files`).
+    files: TraceFiles,
 }
 
 /// A stored run.
@@ -284,8 +290,19 @@ pub fn controller_key(label: &str) -> String {
 }
 
 impl SqliteStore {
-    /// Opens (creating if needed) and migrates the database at `path`.
+    /// Opens (creating if needed) and migrates the database at `path`, its trace files in the
+    /// default directory beside it ([`default_trace_dir`]).
     pub async fn open(path: &Path, read_connections: u32) -> DbResult<SqliteStore> {
+        Self::open_with_traces(path, read_connections, &default_trace_dir(path)).await
+    }
+
+    /// [`SqliteStore::open`] with the trace files under `trace_dir` (created when the first trace
+    /// is stored).
+    pub async fn open_with_traces(
+        path: &Path,
+        read_connections: u32,
+        trace_dir: &Path,
+    ) -> DbResult<SqliteStore> {
         let options = SqliteConnectOptions::new()
             .filename(path)
             .create_if_missing(true)
@@ -336,6 +353,7 @@ impl SqliteStore {
             reader,
             checkpointer,
             health: std::sync::Arc::new(StorageHealth::new(path)),
+            files: TraceFiles::new(trace_dir.to_path_buf()),
         };
         store.enable_incremental_vacuum().await?;
         Ok(store)
@@ -343,6 +361,11 @@ impl SqliteStore {
 
     pub(crate) fn writer(&self) -> &SqlitePool {
         &self.writer
+    }
+
+    /// The trace directory and its files.
+    pub fn trace_files(&self) -> &TraceFiles {
+        &self.files
     }
 
     pub async fn close(&self) {
@@ -822,7 +845,8 @@ impl SqliteStore {
         .transpose()
     }
 
-    /// The chunks of one channel overlapping rows `[first_row, end_row)`, in order.
+    /// The chunks of one channel overlapping rows `[first_row, end_row)`, in order: their bytes
+    /// read from the trace's file, or from the rows for a trace stored before trace files.
     pub async fn trace_chunks(
         &self,
         run_id: &str,
@@ -831,8 +855,10 @@ impl SqliteStore {
         end_row: usize,
     ) -> DbResult<Vec<ChunkRow>> {
         let rows = sqlx::query(
-            "SELECT channel, chunk, first_row, row_count, data FROM trace_chunks \
-             WHERE run_id = ? AND channel = ? AND first_row < ? AND first_row + row_count > ? ORDER BY chunk",
+            "SELECT c.channel, c.chunk, c.first_row, c.row_count, c.data, c.data_offset, c.data_length, t.file \
+             FROM trace_chunks c JOIN traces t ON t.run_id = c.run_id \
+             WHERE c.run_id = ? AND c.channel = ? AND c.first_row < ? AND c.first_row + c.row_count > ? \
+             ORDER BY c.chunk",
         )
         .bind(run_id)
         .bind(channel as i64)
@@ -840,17 +866,14 @@ impl SqliteStore {
         .bind(first_row as i64)
         .fetch_all(&self.reader)
         .await?;
-        rows.iter()
-            .map(|row| {
-                Ok(ChunkRow {
-                    channel: row.try_get::<i64, _>("channel")? as usize,
-                    chunk: row.try_get::<i64, _>("chunk")? as usize,
-                    first_row: row.try_get::<i64, _>("first_row")? as usize,
-                    rows: row.try_get::<i64, _>("row_count")? as usize,
-                    data: row.try_get("data")?,
-                })
-            })
-            .collect()
+        let mut chunks = Vec::with_capacity(rows.len());
+        for row in &rows {
+            chunks.push(StoredChunk::from_row(row)?);
+        }
+        let files = self.files.clone();
+        tokio::task::spawn_blocking(move || read_chunks(&files, chunks))
+            .await
+            .map_err(|error| sqlx::Error::Io(std::io::Error::other(error)))?
     }
 
     /// The controller series a run reported (identified parameters, solve times), by name.
@@ -899,6 +922,40 @@ impl SqliteStore {
         .fetch_one(&self.reader)
         .await?;
         Ok((row.try_get("raw")?, row.try_get("stored")?))
+    }
+
+    /// Removes the trace files no `traces` row names (orphans of a crash between a file and its
+    /// commit, or between a delete's commit and its unlinks) and no running claim may still be
+    /// writing; returns how many. Run at start-up, before any worker.
+    pub async fn sweep_trace_files(&self) -> DbResult<usize> {
+        let named: std::collections::HashSet<String> =
+            sqlx::query_scalar("SELECT file FROM traces WHERE file IS NOT NULL")
+                .fetch_all(&self.reader)
+                .await?
+                .into_iter()
+                .collect();
+        let held: std::collections::HashSet<String> = sqlx::query_scalar(
+            "SELECT claim_token FROM runs WHERE status = 'running' AND claim_token IS NOT NULL",
+        )
+        .fetch_all(&self.reader)
+        .await?
+        .into_iter()
+        .collect();
+        let files = self.files.clone();
+        Ok(
+            tokio::task::spawn_blocking(move || files.sweep(&named, &held))
+                .await
+                .map_err(|error| sqlx::Error::Io(std::io::Error::other(error)))??,
+        )
+    }
+
+    /// Unlinks the files of traces whose rows a committed transaction deleted, off the runtime.
+    pub(crate) async fn remove_trace_files(&self, files: Vec<String>) {
+        if files.is_empty() {
+            return;
+        }
+        let traces = self.files.clone();
+        let _ = tokio::task::spawn_blocking(move || traces.remove(&files)).await;
     }
 }
 
@@ -1016,17 +1073,19 @@ async fn replayed_experiment(
 }
 
 /// Appends the statements that write a run's trace (its row and its chunks' rows, 100 a
-/// statement) to `sql`, a script of statements sent to the writer at once.
+/// statement) to `sql`, a script of statements sent to the writer at once. The chunks' bytes are
+/// in `file` (written before, see `trace_files`); their rows say where.
 pub(crate) fn push_trace(
     sql: &mut QueryBuilder<Sqlite>,
     run_id: &str,
     trace: &EncodedTrace,
     encoding: &str,
     decimation: u32,
+    file: &str,
 ) {
     sql.push(
         "INSERT INTO traces (run_id, columns_json, derived_json, row_count, chunk_rows, encoding, \
-         raw_bytes, stored_bytes, decimation) ",
+         raw_bytes, stored_bytes, decimation, file) ",
     );
     sql.push_values([trace], |mut row, trace| {
         row.push_bind(run_id.to_string())
@@ -1037,21 +1096,82 @@ pub(crate) fn push_trace(
             .push_bind(encoding.to_string())
             .push_bind(trace.raw_bytes() as i64)
             .push_bind(trace.stored_bytes() as i64)
-            .push_bind(i64::from(decimation));
+            .push_bind(i64::from(decimation))
+            .push_bind(file.to_string());
     });
     sql.push(";\n");
-    for batch in trace.chunks.chunks(100) {
-        sql.push("INSERT INTO trace_chunks (run_id, channel, chunk, first_row, row_count, data) ");
-        sql.push_values(batch, |mut row, chunk| {
+    let chunks: Vec<_> = trace.chunks.iter().zip(layout(trace)).collect();
+    for batch in chunks.chunks(100) {
+        sql.push(
+            "INSERT INTO trace_chunks (run_id, channel, chunk, first_row, row_count, data_offset, data_length) ",
+        );
+        sql.push_values(batch, |mut row, (chunk, (offset, length))| {
             row.push_bind(run_id.to_string())
                 .push_bind(chunk.channel as i64)
                 .push_bind(chunk.chunk as i64)
                 .push_bind(chunk.first_row as i64)
                 .push_bind(chunk.rows as i64)
-                .push_bind(chunk.data.clone());
+                .push_bind(*offset as i64)
+                .push_bind(*length as i64);
         });
         sql.push(";\n");
     }
+}
+
+/// A chunk as its row stores it: its bytes in the row (a trace stored before trace files), or
+/// where they lie in its trace's file.
+pub struct StoredChunk {
+    pub chunk: ChunkRow,
+    /// `(file, offset, length)` when the bytes are in a file.
+    pub in_file: Option<(String, u64, u64)>,
+}
+
+impl StoredChunk {
+    /// From a row with the columns of `trace_chunks` and `traces.file`.
+    pub fn from_row(row: &sqlx::sqlite::SqliteRow) -> DbResult<StoredChunk> {
+        let data: Option<Vec<u8>> = row.try_get("data")?;
+        let in_file = match data {
+            Some(_) => None,
+            None => {
+                let file: Option<String> = row.try_get("file")?;
+                let offset: Option<i64> = row.try_get("data_offset")?;
+                let length: Option<i64> = row.try_get("data_length")?;
+                match (file, offset, length) {
+                    (Some(file), Some(offset), Some(length)) => {
+                        Some((file, offset as u64, length as u64))
+                    }
+                    _ => return Err(decode_error("trace_chunks.data", "NULL without a file")),
+                }
+            }
+        };
+        Ok(StoredChunk {
+            chunk: ChunkRow {
+                channel: row.try_get::<i64, _>("channel")? as usize,
+                chunk: row.try_get::<i64, _>("chunk")? as usize,
+                first_row: row.try_get::<i64, _>("first_row")? as usize,
+                rows: row.try_get::<i64, _>("row_count")? as usize,
+                data: data.unwrap_or_default(),
+            },
+            in_file,
+        })
+    }
+}
+
+/// The chunks with their bytes, those in files read from them (each file opened once).
+pub fn read_chunks(files: &TraceFiles, chunks: Vec<StoredChunk>) -> DbResult<Vec<ChunkRow>> {
+    let mut open: Option<(String, std::fs::File)> = None;
+    let mut read = Vec::with_capacity(chunks.len());
+    for StoredChunk { mut chunk, in_file } in chunks {
+        if let Some((file, offset, length)) = in_file {
+            if open.as_ref().is_none_or(|(name, _)| *name != file) {
+                open = Some((file.clone(), std::fs::File::open(files.path(&file))?));
+            }
+            let (_, handle) = open.as_ref().expect("opened above");
+            chunk.data = trace_files::read_at(handle, offset, length)?;
+        }
+        read.push(chunk);
+    }
+    Ok(read)
 }
 
 /// The runs of an experiment for its metric columns, in position order. Without the scenarios

@@ -550,6 +550,7 @@ pub(crate) async fn store_until_lease_ends(
         tokio::time::sleep(wait).await;
         wait = (wait * 2).min(STORE_RETRY_MAX);
         if let Some(Renewal::Lost) = renew_once(context, claim, control, &mut lease_until).await {
+            queue::remove_trace_file(&context.store, claim).await;
             return warn!("lease lost while storing: the result is discarded");
         }
     }

@@ -91,9 +91,21 @@ impl Store {
     }
 
     pub async fn open_at(location: &Location, read_connections: u32) -> DbResult<Store> {
+        Self::open_with_traces(location, read_connections, None).await
+    }
+
+    /// [`Store::open_at`], a SQLite store's trace files under `trace_dir` (by default beside the
+    /// database: [`super::default_trace_dir`]). PostgreSQL keeps chunks in its rows.
+    pub async fn open_with_traces(
+        location: &Location,
+        read_connections: u32,
+        trace_dir: Option<&Path>,
+    ) -> DbResult<Store> {
         Ok(match location {
             Location::Sqlite(path) => {
-                Store::Sqlite(SqliteStore::open(path, read_connections).await?)
+                let default = super::default_trace_dir(path);
+                let traces = trace_dir.unwrap_or(&default);
+                Store::Sqlite(SqliteStore::open_with_traces(path, read_connections, traces).await?)
             }
             Location::Postgres(url) => Store::Postgres(PgStore::open(url, read_connections).await?),
         })
@@ -174,6 +186,23 @@ impl Store {
         match self {
             Store::Sqlite(store) => store.database_bytes(),
             Store::Postgres(_) => 0,
+        }
+    }
+
+    /// The directory of a SQLite store's trace files (`None` on PostgreSQL).
+    pub fn trace_dir(&self) -> Option<&Path> {
+        match self {
+            Store::Sqlite(store) => Some(store.trace_files().root()),
+            Store::Postgres(_) => None,
+        }
+    }
+
+    /// Removes the trace files no stored trace names (SQLite; see
+    /// [`SqliteStore::sweep_trace_files`]); how many. Nothing to do on PostgreSQL.
+    pub async fn sweep_trace_files(&self) -> DbResult<usize> {
+        match self {
+            Store::Sqlite(store) => store.sweep_trace_files().await,
+            Store::Postgres(_) => Ok(0),
         }
     }
 

@@ -4,6 +4,7 @@
 //! `ON DELETE CASCADE`; an experiment's runs are deleted with it, in the same transaction. A run
 //! deleted while a worker holds it cannot come back: the worker's next renewal or its attempt to
 //! store the result names the run's claim token, matches no row, and the result is discarded.
+//! The files of deleted traces (`trace_files`) are unlinked once the deletion has committed.
 
 use sqlx::Row;
 
@@ -41,17 +42,30 @@ impl SqliteStore {
     /// Deletes a run and everything stored about it; `None` when there is no such run.
     pub async fn delete_run(&self, id: &str) -> DbResult<Option<DeletedRun>> {
         let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let files: Vec<String> =
+            sqlx::query_scalar("SELECT file FROM traces WHERE run_id = ? AND file IS NOT NULL")
+                .bind(id)
+                .fetch_all(&mut *tx)
+                .await?;
         let row = sqlx::query("DELETE FROM runs WHERE id = ? RETURNING id, status")
             .bind(id)
             .fetch_optional(&mut *tx)
             .await?;
         tx.commit().await?;
+        self.remove_trace_files(files).await;
         row.as_ref().map(deleted_run).transpose()
     }
 
     /// Deletes an experiment and its runs; `None` when there is no such experiment.
     pub async fn delete_experiment(&self, id: &str) -> DbResult<Option<Vec<DeletedRun>>> {
         let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let files: Vec<String> = sqlx::query_scalar(
+            "SELECT t.file FROM runs r JOIN traces t ON t.run_id = r.id \
+             WHERE r.experiment_id = ? AND t.file IS NOT NULL",
+        )
+        .bind(id)
+        .fetch_all(&mut *tx)
+        .await?;
         let rows = sqlx::query(
             "DELETE FROM runs WHERE experiment_id = ? RETURNING id, status, position, seq",
         )
@@ -68,6 +82,7 @@ impl SqliteStore {
             return Ok(None);
         }
         tx.commit().await?;
+        self.remove_trace_files(files).await;
         let mut runs: Vec<(i64, i64, DeletedRun)> = rows
             .iter()
             .map(|row| {
