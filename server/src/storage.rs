@@ -65,6 +65,10 @@ pub fn fault_cause(error: &sqlx::Error) -> Option<String> {
             .contains(&code)
             .then(|| database.message().to_string())
         }
+        // A trace file (SQLite's trace directory) that could not be written for want of space.
+        sqlx::Error::Io(io) if io.kind() == std::io::ErrorKind::StorageFull => {
+            Some(format!("the disk is full: {io}"))
+        }
         sqlx::Error::Io(io) => Some(format!("I/O error: {io}")),
         sqlx::Error::PoolTimedOut => Some("the database did not answer in time".into()),
         sqlx::Error::PoolClosed => Some("the database is closed".into()),

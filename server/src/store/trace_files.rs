@@ -127,11 +127,14 @@ impl TraceFiles {
                         .chain(created.iter().map(PathBuf::as_path)),
                 )
             });
-        if written.is_err() {
+        written.map_err(|error| {
             let _ = fs::remove_file(&partial);
             let _ = fs::remove_file(&path);
-        }
-        written
+            io::Error::new(
+                error.kind(),
+                format!("writing the trace file {}: {error}", path.display()),
+            )
+        })
     }
 
     /// Creates the directories up to `directory`; the parents of those it created, whose entries

@@ -1,6 +1,6 @@
-//! A database that stays its size (issue 14): deleting runs and experiments returns their
-//! traces' pages to the filesystem (incremental vacuum), so repeated submit/delete cycles do not
-//! grow the file. The WAL's bound under sustained load is `examples/wal_load.rs` (tests/load).
+//! A database that stays its size (issue 14): deleting runs and experiments removes their trace
+//! files and returns their rows' pages to the filesystem (incremental vacuum), so repeated
+//! submit/delete cycles do not grow what is stored (database, WAL and trace files). The WAL's bound under sustained load is `examples/wal_load.rs` (tests/load).
 
 use std::time::Duration;
 
@@ -15,8 +15,19 @@ fn bytes(path: &std::path::Path) -> u64 {
     std::fs::metadata(path).map_or(0, |m| m.len())
 }
 
-/// Bytes of the database file once the maintenance task has checkpointed the WAL and returned
-/// the free pages (it runs every 200 ms): waits for the free list to drain and the file to settle.
+/// Bytes stored: the database file, its WAL, and the trace files (`<database>.traces`).
+fn stored_bytes(app: &TestApp) -> u64 {
+    bytes(&app.database)
+        + bytes(&rovlab_server::store::wal_path(&app.database))
+        + trace_bytes(app)
+}
+
+fn trace_bytes(app: &TestApp) -> u64 {
+    rovlab_server::store::directory_bytes(&rovlab_server::store::default_trace_dir(&app.database))
+}
+
+/// Bytes stored once the maintenance task has checkpointed the WAL and returned the free pages
+/// (it runs every 200 ms): waits for the free list to drain and the sizes to settle.
 async fn settled_size(app: &TestApp) -> u64 {
     let options = sqlx::sqlite::SqliteConnectOptions::new()
         .filename(&app.database)
@@ -29,7 +40,7 @@ async fn settled_size(app: &TestApp) -> u64 {
             .fetch_one(&pool)
             .await
             .unwrap();
-        let size = bytes(&app.database);
+        let size = stored_bytes(app);
         if free < 256 && size == last {
             break;
         }
@@ -103,6 +114,7 @@ async fn cycle(app: &TestApp) -> u64 {
             "the trace of {id} is deleted with it"
         );
     }
+    assert_eq!(trace_bytes(app), 0, "every trace file is removed with its run");
     full
 }
 
@@ -122,9 +134,10 @@ async fn repeated_submit_and_delete_cycles_do_not_grow_the_database_file() {
         after_delete.push(settled_size(&app).await);
     }
     eprintln!(
-        "database bytes: empty {empty}, with runs {with_runs:?}, after deleting {after_delete:?}"
+        "database + WAL + trace file bytes: empty {empty}, with runs {with_runs:?}, after deleting {after_delete:?}"
     );
-    // Six paper-PID traces are about 2.6 MB: the file holds them, then gives them back.
+    // Six paper-PID traces are about 2.6 MB: the trace files hold them, then are removed, and
+    // the database gives back the pages of their rows.
     let traces = with_runs[0] - empty;
     assert!(traces > 2_000_000, "{with_runs:?} over {empty}");
     for (cycle, (&full, &emptied)) in with_runs.iter().zip(&after_delete).enumerate() {
