@@ -114,20 +114,10 @@ impl TraceFiles {
     /// fsync of every directory it created or renamed into. A failure leaves no file at `file`.
     pub fn write(&self, file: &str, trace: &EncodedTrace) -> io::Result<()> {
         let path = self.path(file);
-        let directory = path.parent().unwrap_or(&self.root).to_path_buf();
-        let created = self.create_dirs(&directory)?;
         let mut partial = path.clone().into_os_string();
         partial.push(PARTIAL_SUFFIX);
         let partial = PathBuf::from(partial);
-        let written = write_synced(&partial, trace)
-            .and_then(|()| fs::rename(&partial, &path))
-            .and_then(|()| {
-                sync_dirs(
-                    std::iter::once(directory.as_path())
-                        .chain(created.iter().map(PathBuf::as_path)),
-                )
-            });
-        written.map_err(|error| {
+        self.write_at(&path, &partial, trace).map_err(|error| {
             let _ = fs::remove_file(&partial);
             let _ = fs::remove_file(&path);
             io::Error::new(
@@ -135,6 +125,14 @@ impl TraceFiles {
                 format!("writing the trace file {}: {error}", path.display()),
             )
         })
+    }
+
+    fn write_at(&self, path: &Path, partial: &Path, trace: &EncodedTrace) -> io::Result<()> {
+        let directory = path.parent().unwrap_or(&self.root);
+        let created = self.create_dirs(directory)?;
+        write_synced(partial, trace)?;
+        fs::rename(partial, path)?;
+        sync_dirs(std::iter::once(directory).chain(created.iter().map(PathBuf::as_path)))
     }
 
     /// Creates the directories up to `directory`; the parents of those it created, whose entries

@@ -36,6 +36,14 @@ async fn stored_rows(app: &TestApp, id: &str) -> Vec<(&'static str, i64)> {
     counts
 }
 
+/// Bytes of the SQLite store's trace files (none on PostgreSQL, whose chunks are rows).
+fn trace_file_bytes(app: &TestApp) -> Option<u64> {
+    crate::helpers::test_postgres().is_none().then(|| {
+        let dir = rovlab_server::store::default_trace_dir(&app.database);
+        rovlab_server::store::directory_bytes(&dir)
+    })
+}
+
 fn nothing_stored(counts: &[(&'static str, i64)]) -> bool {
     counts.iter().all(|(_, n)| *n == 0)
 }
@@ -68,6 +76,7 @@ async fn deleting_a_run_removes_it_with_its_metrics_trace_and_tags() {
             .all(|(table, n)| *n > 0 || *table == "run_series"),
         "a done run has every row: {before:?}"
     );
+    assert!(trace_file_bytes(&app).is_none_or(|bytes| bytes > 0));
 
     let response = delete(&app, &format!("/v1/runs/{id}")).await;
     assert_eq!(response.status(), 200);
@@ -75,6 +84,11 @@ async fn deleting_a_run_removes_it_with_its_metrics_trace_and_tags() {
     assert_eq!(deleted, json!({"id": id, "run_ids": [id]}));
     let after = stored_rows(&app, &id).await;
     assert!(nothing_stored(&after), "{after:?}");
+    assert_eq!(
+        trace_file_bytes(&app).unwrap_or(0),
+        0,
+        "its trace file is removed"
+    );
     assert_eq!(app.get(&format!("/v1/runs/{id}")).await.status(), 404);
     assert_eq!(app.get(&format!("/v1/runs/{id}/trace")).await.status(), 404);
     assert_eq!(delete(&app, &format!("/v1/runs/{id}")).await.status(), 404);
@@ -219,6 +233,11 @@ async fn deleting_an_experiment_deletes_its_runs_and_it_can_be_renamed_first() {
         let rows = stored_rows(&app, run).await;
         assert!(nothing_stored(&rows), "{run}: {rows:?}");
     }
+    assert_eq!(
+        trace_file_bytes(&app).unwrap_or(0),
+        0,
+        "the trace files of stored and of still running runs are removed"
+    );
     assert_eq!(
         app.sql_count("SELECT count(*) FROM experiments WHERE id = ?", &id)
             .await,

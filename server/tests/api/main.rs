@@ -24,4 +24,5 @@ mod series;
 mod shared_store;
 mod space;
 mod tls;
+mod trace_files;
 mod validation;
