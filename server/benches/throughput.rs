@@ -7,7 +7,8 @@
 //! window (the workers simulating meanwhile), the worker time per run split into claim, simulate,
 //! encode and store (from `rovlab_run_phase_seconds_total`), the CPU time per run (user + system
 //! of the whole process, the clients included, and split by thread: simulation threads, SQLite
-//! connection threads, the async runtime, the rest), and the database's bytes per run.
+//! connection threads, the async runtime with its blocking pool (where SQLite's trace files are
+//! written and fsynced), the rest), and the bytes stored per run (database, WAL and trace files).
 //!
 //! The clients poll `rovlab_runs{status="done"}` on `/metrics` every [`POLL`] once all runs are
 //! submitted (a running total the store keeps, not a count over the runs).
@@ -210,7 +211,7 @@ async fn bench() {
         let trace_bytes = after["rovlab_trace_bytes{form=\"stored\"}"]
             - before["rovlab_trace_bytes{form=\"stored\"}"];
         println!(
-            "  database + WAL: {:.1} MB, {:.0} kB per run ({:.0} kB of it trace blobs)",
+            "  database + WAL + trace files: {:.1} MB, {:.0} kB per run ({:.0} kB of it trace chunks)",
             stored as f64 / 1e6,
             (stored.saturating_sub(stored_before)) as f64 / runs / 1e3,
             trace_bytes / runs / 1e3
@@ -281,12 +282,13 @@ fn cpu_split(before: &HashMap<&str, f64>, after: &HashMap<&str, f64>, runs: f64)
     )
 }
 
-/// Bytes of the database file and its WAL.
+/// Bytes of the database file, its WAL and its trace files (`<database>.traces`).
 fn database_bytes(database: &std::path::Path) -> u64 {
     let size = |path: std::path::PathBuf| std::fs::metadata(path).map_or(0, |m| m.len());
-    let mut wal = database.as_os_str().to_owned();
-    wal.push("-wal");
-    size(database.to_path_buf()) + size(wal.into())
+    let traces = rovlab_server::store::default_trace_dir(database);
+    size(database.to_path_buf())
+        + size(rovlab_server::store::wal_path(database))
+        + rovlab_server::store::directory_bytes(&traces)
 }
 
 /// A fresh database `rovlab_bench_throughput` on the PostgreSQL `server`, its settings printed.

@@ -119,10 +119,29 @@ fn free_bytes(path: &Path) -> Option<u64> {
     }
 }
 
+/// An error naming `what` when fewer than [`DISK_RESERVE_BYTES`] are free at `directory`.
+fn check_free(directory: &Path, what: &str) -> Result<(), String> {
+    match free_bytes(directory) {
+        Some(free) if free < DISK_RESERVE_BYTES => Err(format!(
+            "database or disk is full: {free} bytes free on {what}, \
+             {DISK_RESERVE_BYTES} kept for the results of accepted runs"
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// `path` or its nearest ancestor that exists.
+fn existing_ancestor(path: &Path) -> Option<&Path> {
+    path.ancestors()
+        .find(|dir| !dir.as_os_str().is_empty() && dir.exists())
+}
+
 /// What the server knows of its storage; one per store, shared by every part that writes.
 #[derive(Debug)]
 pub struct StorageHealth {
     database: PathBuf,
+    /// A SQLite store's trace directory, when it may be on another filesystem than the database.
+    trace_dir: Option<PathBuf>,
     opened: Option<FileIdentity>,
     last_fault: Mutex<Option<(Instant, String)>>,
     /// Claim tokens whose writes the storage refused (a renewal, or the result until the lease
@@ -136,6 +155,7 @@ impl StorageHealth {
     pub fn remote() -> Self {
         StorageHealth {
             database: PathBuf::new(),
+            trace_dir: None,
             opened: None,
             last_fault: Mutex::new(None),
             lost: Mutex::new(HashSet::new()),
@@ -146,9 +166,19 @@ impl StorageHealth {
     pub fn new(database: &Path) -> Self {
         StorageHealth {
             database: database.to_path_buf(),
+            trace_dir: None,
             opened: identity(database),
             last_fault: Mutex::new(None),
             lost: Mutex::new(HashSet::new()),
+        }
+    }
+
+    /// [`Self::new`], the free space also checked where the trace files go (the nearest
+    /// existing directory of `trace_dir`: it is created with the first trace).
+    pub fn with_trace_dir(database: &Path, trace_dir: &Path) -> Self {
+        StorageHealth {
+            trace_dir: Some(trace_dir.to_path_buf()),
+            ..Self::new(database)
         }
     }
 
@@ -194,12 +224,10 @@ impl StorageHealth {
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
             .unwrap_or(Path::new("."));
-        match free_bytes(directory) {
-            Some(free) if free < DISK_RESERVE_BYTES => Err(format!(
-                "database or disk is full: {free} bytes free on the database's filesystem, \
-                 {DISK_RESERVE_BYTES} kept for the results of accepted runs"
-            )),
-            _ => Ok(()),
+        check_free(directory, "the database's filesystem")?;
+        match self.trace_dir.as_deref().and_then(existing_ancestor) {
+            Some(traces) => check_free(traces, "the trace files' filesystem"),
+            None => Ok(()),
         }
     }
 
@@ -283,6 +311,16 @@ mod tests {
         assert!(health.check_file().is_err());
         std::fs::write(&path, b"two").unwrap();
         assert!(health.check_file().is_err());
+    }
+
+    #[test]
+    fn the_free_space_of_a_trace_directory_not_made_yet_is_its_parent_s() {
+        let dir = tempfile::tempdir().unwrap();
+        let traces = dir.path().join("db.traces");
+        assert_eq!(existing_ancestor(&traces.join("ab")), Some(dir.path()));
+        let health = StorageHealth::with_trace_dir(&dir.path().join("db"), &traces);
+        assert!(health.check_space().is_ok());
+        assert_eq!(health.trace_dir.as_deref(), Some(traces.as_path()));
     }
 
     #[test]

@@ -352,7 +352,7 @@ impl SqliteStore {
             writer,
             reader,
             checkpointer,
-            health: std::sync::Arc::new(StorageHealth::new(path)),
+            health: std::sync::Arc::new(StorageHealth::with_trace_dir(path, trace_dir)),
             files: TraceFiles::new(trace_dir.to_path_buf()),
         };
         store.enable_incremental_vacuum().await?;
