@@ -179,6 +179,9 @@ async fn migrate_store_moves_a_sqlite_lab_to_postgres_with_table_1_byte_for_byte
     let lone = app.submit(&paper_pid()).await;
     app.wait_until_ended(&lone).await;
     let lone_before = app.run(&lone).await;
+    // Its chunks are in the SQLite store's trace files; PostgreSQL's copy has them in rows.
+    let trace_path = format!("/v1/runs/{lone}/trace?format=csv");
+    let trace_before = app.get(&trace_path).await.bytes().await.unwrap();
     app.stop().await;
 
     let dir = tempfile::tempdir().unwrap();
@@ -196,6 +199,16 @@ async fn migrate_store_moves_a_sqlite_lab_to_postgres_with_table_1_byte_for_byte
     let postgres = spawn_app_in(std::sync::Arc::new(dir), |_| {}).await;
     assert_eq!(table_bytes(&postgres, &experiment).await, from_sqlite);
     assert_eq!(postgres.run(&lone).await, lone_before);
+    let trace_after = postgres.get(&trace_path).await.bytes().await.unwrap();
+    assert!(
+        trace_before.len() > 1000,
+        "a trace: {} bytes",
+        trace_before.len()
+    );
+    assert_eq!(
+        trace_after, trace_before,
+        "the trace read from the copy is the same"
+    );
     // Work goes on in the new store, after the old ids.
     let next = postgres.submit(&paper_pid()).await;
     assert_eq!(postgres.wait_until_ended(&next).await["status"], "done");

@@ -17,9 +17,7 @@ fn bytes(path: &std::path::Path) -> u64 {
 
 /// Bytes stored: the database file, its WAL, and the trace files (`<database>.traces`).
 fn stored_bytes(app: &TestApp) -> u64 {
-    bytes(&app.database)
-        + bytes(&rovlab_server::store::wal_path(&app.database))
-        + trace_bytes(app)
+    bytes(&app.database) + bytes(&rovlab_server::store::wal_path(&app.database)) + trace_bytes(app)
 }
 
 fn trace_bytes(app: &TestApp) -> u64 {
@@ -114,7 +112,11 @@ async fn cycle(app: &TestApp) -> u64 {
             "the trace of {id} is deleted with it"
         );
     }
-    assert_eq!(trace_bytes(app), 0, "every trace file is removed with its run");
+    assert_eq!(
+        trace_bytes(app),
+        0,
+        "every trace file is removed with its run"
+    );
     full
 }
 
