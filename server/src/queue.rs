@@ -16,8 +16,8 @@ use sqlx::Row;
 use crate::clock::{new_id, now_ms};
 use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::store::{
-    DbResult, MetricRow, NewRun, Store, TraceFiles, controller_key, file_bytes, file_name,
-    push_trace, trace_retention,
+    DbResult, MetricRow, NewRun, PARTIAL_SUFFIX, Store, TraceFiles, controller_key, file_bytes,
+    file_name, push_trace, trace_retention,
 };
 use crate::trace_codec::{self, EncodedTrace};
 
@@ -512,6 +512,15 @@ pub async fn reap_expired_noting(
     sqlite_or!(store, pg => pg.reap_expired_noting(max_attempts, note));
     let now = now_ms();
     let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    // The trace files the expired attempts may have written: their claims end here, so no row
+    // will ever name those files (a worker still holding one finds its claim gone and removes
+    // its file itself).
+    let expired: Vec<(String, String)> = sqlx::query_as(
+        "SELECT id, claim_token FROM runs WHERE status = 'running' AND lease_expires_ms < ?",
+    )
+    .bind(now)
+    .fetch_all(&mut *tx)
+    .await?;
     let rows = sqlx::query(
         "UPDATE runs SET \
            status = CASE WHEN cancel_requested = 1 THEN 'cancelled' WHEN attempts >= ?1 THEN 'failed' ELSE 'queued' END, \
@@ -528,6 +537,12 @@ pub async fn reap_expired_noting(
     .fetch_all(&mut *tx)
     .await?;
     tx.commit().await?;
+    let files = expired
+        .iter()
+        .map(|(run_id, token)| file_name(run_id, token))
+        .flat_map(|file| [format!("{file}{PARTIAL_SUFFIX}"), file])
+        .collect();
+    store.remove_trace_files(files).await;
     let mut reaped = Reaped::default();
     for row in rows {
         let id: String = row.try_get("id")?;

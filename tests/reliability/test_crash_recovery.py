@@ -1,7 +1,7 @@
 """Crash safety (issue 6, item 1): 200 runs survive three `kill -9`s of the server mid-batch.
 
-At the end every run is done exactly once (one set of metrics, one trace), and SQLite's
-integrity check passes. Runs on the debug server binary (the core is optimised in dev builds),
+At the end every run is done exactly once (one set of metrics, one trace, whose file holds its
+chunks whole, and no other trace file is left), and SQLite's integrity check passes. Runs on the debug server binary (the core is optimised in dev builds),
 found in cargo's target directory (`cargo metadata`: CARGO_TARGET_DIR, config, ./target) unless
 ROVLAB_SERVER_BIN names one.
 """
@@ -130,4 +130,14 @@ def test_two_hundred_runs_survive_three_kill_minus_nine():
             assert rows == {int(round(DURATION_S / 0.01)) // DECIMATION + 1}, rows
             retried = c.execute("SELECT count(*) FROM runs WHERE attempts > 1").fetchone()[0]
             assert retried >= 1, "some run was interrupted by a kill and ran again"
+            # Each trace's chunk bytes are in its file (docs/SERVICE.md, trace files), whole.
+            sizes = dict(c.execute(
+                "SELECT t.file, SUM(c.data_length) FROM traces t JOIN trace_chunks c ON c.run_id = t.run_id "
+                "GROUP BY t.file").fetchall())
+        assert len(sizes) == RUNS and None not in sizes, "every trace is in a file of its own"
+        traces = Path(db + ".traces")
+        on_disk = {str(f.relative_to(traces)): f.stat().st_size for f in traces.glob("*/*")}
+        # The restart after the last kill swept the orphans of the kills (files whose
+        # transaction never committed); none has appeared since.
+        assert on_disk == sizes, f"{len(set(on_disk) - set(sizes))} orphans, {len(set(sizes) - set(on_disk))} missing"
         print(f"done counts at the three kills: {seen}; runs retried after a kill: {retried}")

@@ -13,9 +13,11 @@
 //! `queue::finish_many`); "stored done" still means durable. A file at its final name is
 //! therefore whole. The name carries the attempt's claim token, so an attempt whose lease expired
 //! never overwrites the file of the attempt that committed; the result of a claim that is no
-//! longer current removes its file. Deleting runs unlinks their files after the commit. A crash
-//! between the file and the commit, or between the commit and an unlink, leaves an orphan:
-//! [`TraceFiles::sweep`] removes those at start-up, before any worker runs.
+//! longer current removes its file, and so does the reaper for the attempts whose leases it ends.
+//! Deleting runs unlinks their files after the commit. A crash between the file and the commit,
+//! or between the commit and an unlink, leaves an orphan: [`TraceFiles::sweep`] removes those at
+//! start-up, before any worker runs (but for the files of claims still held, which the reaper
+//! removes once their leases have expired).
 //!
 //! Layout: `<dir>/<fan>/<run id>.<claim token>.trace`, `<fan>` two hex digits of a hash of the run
 //! id (256 directories: 100 000 runs make ~400 files each). Not a prefix of the id: a run id is a
@@ -31,7 +33,7 @@ use crate::trace_codec::EncodedTrace;
 
 /// What a trace file's name ends with; a file being written ends with [`PARTIAL_SUFFIX`] too.
 const SUFFIX: &str = ".trace";
-const PARTIAL_SUFFIX: &str = ".partial";
+pub const PARTIAL_SUFFIX: &str = ".partial";
 
 /// The trace directory beside a database file by default: `<database>.traces`.
 pub fn default_trace_dir(database: &Path) -> PathBuf {

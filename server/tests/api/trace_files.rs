@@ -123,6 +123,43 @@ async fn a_stale_attempt_neither_overwrites_the_stored_trace_file_nor_leaves_its
     store.close().await;
 }
 
+#[tokio::test]
+async fn the_reaper_removes_the_file_of_an_attempt_whose_lease_it_ends() {
+    if sqlite_only("the_reaper_removes_the_file_of_an_attempt_whose_lease_it_ends") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let database = dir.path().join("q.db");
+    let store = Store::open(&database, 2).await.unwrap();
+    store
+        .insert_runs(None, &[new_run("run_r")], 10)
+        .await
+        .unwrap();
+    // A worker that wrote its trace file and died before its transaction.
+    let claim = queue::claim(&store, Duration::from_millis(50))
+        .await
+        .unwrap()
+        .expect("a claim");
+    let result = std::sync::Arc::new(with_trace(small_trace(5.0)));
+    queue::write_trace_file(&store, &std::sync::Arc::new(claim.clone()), &result)
+        .await
+        .unwrap();
+    let file = default_trace_dir(&database).join(file_name("run_r", &claim.token));
+    assert!(file.is_file());
+    assert_eq!(
+        store.sweep_trace_files().await.unwrap(),
+        0,
+        "a claim still held keeps its file"
+    );
+    tokio::time::sleep(Duration::from_millis(80)).await;
+    assert_eq!(
+        queue::reap_expired(&store, 3).await.unwrap().requeued,
+        ["run_r"]
+    );
+    assert!(!file.exists(), "the reaper removed it");
+    store.close().await;
+}
+
 /// The schema before trace files: every migration older than `20261217060000_trace_files`.
 async fn database_before_trace_files(dir: &Path) -> PathBuf {
     let migrations = dir.join("migrations");
