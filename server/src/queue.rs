@@ -16,8 +16,8 @@ use sqlx::Row;
 use crate::clock::{new_id, now_ms};
 use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::store::{
-    DbResult, MetricRow, NewRun, PARTIAL_SUFFIX, Store, TraceFiles, controller_key, file_bytes,
-    file_name, push_trace, trace_retention,
+    DbResult, MetricRow, NewRun, Store, TraceFiles, controller_key, file_bytes, file_name,
+    push_trace, trace_retention,
 };
 use crate::trace_codec::{self, EncodedTrace};
 
@@ -540,7 +540,6 @@ pub async fn reap_expired_noting(
     let files = expired
         .iter()
         .map(|(run_id, token)| file_name(run_id, token))
-        .flat_map(|file| [format!("{file}{PARTIAL_SUFFIX}"), file])
         .collect();
     store.remove_trace_files(files).await;
     let mut reaped = Reaped::default();

@@ -38,7 +38,7 @@ pub use postgres::PgStore;
 pub use postgres_queue::QUEUED_CHANNEL;
 use rows::{experiment_from_row, list_runs_query, metric_from_row, run_from_row, whole_scenario};
 pub use trace_files::{
-    PARTIAL_SUFFIX, TraceFiles, default_trace_dir, directory_bytes, file_bytes, file_name, layout,
+    TraceFiles, default_trace_dir, directory_bytes, file_bytes, file_name, layout,
 };
 
 pub type DbResult<T> = Result<T, sqlx::Error>;

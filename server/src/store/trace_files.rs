@@ -8,12 +8,15 @@
 //! through SQLite's cache on the one writer connection that submissions and claims also need
 //! (~4 ms of its CPU per run); a file is written once, by the worker, and fsynced once.
 //!
-//! Durability: a file is written under a temporary name, `fdatasync`ed, renamed to its name and
-//! its directory fsynced, all before the transaction that names it commits (see
-//! `queue::finish_many`); "stored done" still means durable. A file at its final name is
-//! therefore whole. The name carries the attempt's claim token, so an attempt whose lease expired
-//! never overwrites the file of the attempt that committed; the result of a claim that is no
-//! longer current removes its file, and so does the reaper for the attempts whose leases it ends.
+//! Durability: a file is written and `fdatasync`ed (and any directory it created fsynced, with
+//! its parent) before the transaction that names it commits (see `queue::finish_many`); "stored
+//! done" still means durable. One flush per file: a new file's name is made durable by the
+//! `fdatasync` of its contents on Linux's journalling filesystems (ext4, XFS: the create is in the
+//! journal transaction that the flush commits), and a second one, of the directory, measured
+//! another ~4 ms of waiting per run on this machine's disk. The name carries the attempt's claim
+//! token, so an attempt whose lease expired never overwrites the file of the attempt that
+//! committed; the result of a claim that is no longer current removes its file, and so does the
+//! reaper for the attempts whose leases it ends. A write that fails removes what it wrote.
 //! Deleting runs unlinks their files after the commit. A crash between the file and the commit,
 //! or between the commit and an unlink, leaves an orphan: [`TraceFiles::sweep`] removes those at
 //! start-up, before any worker runs (but for the files of claims still held, which the reaper
@@ -31,9 +34,8 @@ use std::path::{Path, PathBuf};
 
 use crate::trace_codec::EncodedTrace;
 
-/// What a trace file's name ends with; a file being written ends with [`PARTIAL_SUFFIX`] too.
+/// What a trace file's name ends with.
 const SUFFIX: &str = ".trace";
-pub const PARTIAL_SUFFIX: &str = ".partial";
 
 /// The trace directory beside a database file by default: `<database>.traces`.
 pub fn default_trace_dir(database: &Path) -> PathBuf {
@@ -71,11 +73,10 @@ pub fn file_name(run_id: &str, claim_token: &str) -> String {
     format!("{:02x}/{run_id}.{claim_token}{SUFFIX}", fan(run_id))
 }
 
-/// The claim token in a trace file's name (or a partial one's), if it is one of ours.
+/// The claim token in a trace file's name, if it is one of ours.
 fn token_of(file: &str) -> Option<&str> {
-    let stem = file.strip_suffix(PARTIAL_SUFFIX).unwrap_or(file);
-    let (_, rest) = stem.strip_suffix(SUFFIX)?.split_once('.')?;
-    Some(rest)
+    let (_, token) = file.strip_suffix(SUFFIX)?.split_once('.')?;
+    Some(token)
 }
 
 /// FNV-1a over the run id, folded to a byte: which of 256 directories holds its files.
@@ -107,20 +108,18 @@ impl TraceFiles {
         self.root.join(file)
     }
 
-    /// Whether `file` is already written whole (a file at its final name is: see the module docs).
+    /// Whether `file` is already written, `bytes` long: in this process only a [`Self::write`]
+    /// that succeeded leaves one (a failed one removes its file), and no other process writes
+    /// under a claim token of this one.
     pub fn is_written(&self, file: &str, bytes: u64) -> bool {
         fs::metadata(self.path(file)).is_ok_and(|metadata| metadata.len() == bytes)
     }
 
-    /// Writes `trace`'s chunks as `file` durably: a partial file, `fdatasync`, rename, and an
-    /// fsync of every directory it created or renamed into. A failure leaves no file at `file`.
+    /// Writes `trace`'s chunks as `file` durably: the file `fdatasync`ed, and every directory
+    /// it created fsynced with its parent. A failure leaves no file at `file`.
     pub fn write(&self, file: &str, trace: &EncodedTrace) -> io::Result<()> {
         let path = self.path(file);
-        let mut partial = path.clone().into_os_string();
-        partial.push(PARTIAL_SUFFIX);
-        let partial = PathBuf::from(partial);
-        self.write_at(&path, &partial, trace).map_err(|error| {
-            let _ = fs::remove_file(&partial);
+        self.write_at(&path, trace).map_err(|error| {
             let _ = fs::remove_file(&path);
             io::Error::new(
                 error.kind(),
@@ -129,16 +128,15 @@ impl TraceFiles {
         })
     }
 
-    fn write_at(&self, path: &Path, partial: &Path, trace: &EncodedTrace) -> io::Result<()> {
+    fn write_at(&self, path: &Path, trace: &EncodedTrace) -> io::Result<()> {
         let directory = path.parent().unwrap_or(&self.root);
         let created = self.create_dirs(directory)?;
-        write_synced(partial, trace)?;
-        fs::rename(partial, path)?;
-        sync_dirs(std::iter::once(directory).chain(created.iter().map(PathBuf::as_path)))
+        write_synced(path, trace)?;
+        sync_dirs(created.iter().map(PathBuf::as_path))
     }
 
-    /// Creates the directories up to `directory`; the parents of those it created, whose entries
-    /// changed, are returned for an fsync.
+    /// Creates the directories up to `directory`; returns those it created and their parents,
+    /// whose entries changed, for an fsync.
     fn create_dirs(&self, directory: &Path) -> io::Result<Vec<PathBuf>> {
         let mut missing = Vec::new();
         let mut at = Some(directory);
@@ -150,17 +148,14 @@ impl TraceFiles {
             return Ok(Vec::new());
         }
         fs::create_dir_all(directory)?;
-        Ok(missing
-            .iter()
-            .filter_map(|dir| dir.parent().map(Path::to_path_buf))
-            .map(|parent| {
-                if parent.as_os_str().is_empty() {
-                    PathBuf::from(".")
-                } else {
-                    parent
-                }
-            })
-            .collect())
+        let parent = |dir: &PathBuf| match dir.parent() {
+            Some(parent) if !parent.as_os_str().is_empty() => parent.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let mut changed: Vec<PathBuf> = missing.iter().map(parent).collect();
+        changed.extend(missing);
+        changed.dedup();
+        Ok(changed)
     }
 
     /// Reads `length` bytes at `offset` of `file`.
@@ -180,7 +175,7 @@ impl TraceFiles {
         }
     }
 
-    /// Removes every trace file (or partial one) that `named` does not hold and whose claim token
+    /// Removes every trace file that `named` does not hold and whose claim token
     /// `held` does not hold (an attempt still running may be writing it); returns how many.
     pub fn sweep(&self, named: &HashSet<String>, held: &HashSet<String>) -> io::Result<usize> {
         let mut removed = 0;
@@ -307,10 +302,8 @@ mod tests {
             second.split_once('/').unwrap().0
         );
         assert_eq!(token_of(&first), Some("claim_a"));
-        assert_eq!(
-            token_of(&format!("{second}{PARTIAL_SUFFIX}")),
-            Some("claim_b")
-        );
+        assert_eq!(token_of(&second), Some("claim_b"));
+        assert_eq!(token_of("ab/notes.txt"), None);
         let fans: HashSet<u8> = (0..2000).map(|i| fan(&format!("run_{i:032x}"))).collect();
         assert!(fans.len() > 200, "{} directories of 256", fans.len());
     }
@@ -340,7 +333,9 @@ mod tests {
         for name in [&kept, &orphan, &running] {
             files.write(name, &trace).unwrap();
         }
-        let stray = files.path(&format!("{orphan}{PARTIAL_SUFFIX}"));
+        // Half written when the process died.
+        let stray = files.path(&file_name("run_3", "claim_d"));
+        fs::create_dir_all(stray.parent().unwrap()).unwrap();
         fs::write(&stray, b"half").unwrap();
         let named = HashSet::from([kept.clone()]);
         let held = HashSet::from(["claim_c".to_string()]);

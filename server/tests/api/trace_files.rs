@@ -320,17 +320,18 @@ async fn orphaned_trace_files_are_removed_at_start_up_and_stored_ones_kept() {
     let dir = app.dir();
     app.stop().await;
 
-    // What a crash leaves: a file whose transaction never committed, and one half written.
+    // What a crash leaves: a file whose transaction never committed, and one half written (of a
+    // run since deleted).
     let orphan = traces.join(file_name(&id, "claim_never_committed"));
     std::fs::create_dir_all(orphan.parent().unwrap()).unwrap();
     std::fs::write(&orphan, b"bytes no row names").unwrap();
-    let partial = traces.join(format!("{}.partial", file_name("run_gone", "claim_x")));
+    let partial = traces.join(file_name("run_gone", "claim_x"));
     std::fs::create_dir_all(partial.parent().unwrap()).unwrap();
     std::fs::write(&partial, b"half").unwrap();
 
     let app = spawn_app_in(dir, |_| {}).await;
     assert!(!orphan.exists(), "the orphan is removed");
-    assert!(!partial.exists(), "the partial file is removed");
+    assert!(!partial.exists(), "the half-written file is removed");
     assert_eq!(
         trace_file_names(&traces),
         stored,
