@@ -19,7 +19,9 @@ use crate::store::{DbResult, Store};
 /// `synchronous = NORMAL`). What it did to submit p99 is in the README (throughput).
 pub const MAX_GROUP: usize = 4;
 /// Most trace bytes stored in one transaction (a group holds at least one run): about two full
-/// paper-run traces, a few milliseconds of writing.
+/// paper-run traces, a few milliseconds of writing. Counted only where the chunks are rows
+/// (PostgreSQL): SQLite's are in trace files, written before the transaction, which holds their
+/// ~30 index rows only.
 pub const MAX_GROUP_BYTES: usize = 1 << 20;
 
 struct Pending {
@@ -68,15 +70,15 @@ impl ResultWriter {
 
 async fn write_groups(store: Store, mut receiver: mpsc::Receiver<Pending>) {
     let mut received = Vec::with_capacity(MAX_GROUP);
+    let chunks_in_rows = store.trace_dir().is_none();
     while receiver.recv_many(&mut received, MAX_GROUP).await > 0 {
         let mut group = Vec::with_capacity(received.len());
         let mut bytes = 0;
         for pending in received.drain(..) {
-            let size = pending
-                .finished
-                .trace
-                .as_ref()
-                .map_or(0, |trace| trace.stored_bytes());
+            let size = match &pending.finished.trace {
+                Some(trace) if chunks_in_rows => trace.stored_bytes(),
+                _ => 0,
+            };
             if !group.is_empty() && bytes + size > MAX_GROUP_BYTES {
                 store_group(&store, std::mem::take(&mut group)).await;
                 bytes = 0;
