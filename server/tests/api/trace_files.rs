@@ -160,7 +160,7 @@ async fn the_reaper_removes_the_file_of_an_attempt_whose_lease_it_ends() {
     store.close().await;
 }
 
-/// The schema before trace files: every migration older than `20261217060000_trace_files`.
+/// The schema before trace files: every migration older than `20261217070000_trace_files`.
 async fn database_before_trace_files(dir: &Path) -> PathBuf {
     let migrations = dir.join("migrations");
     std::fs::create_dir(&migrations).unwrap();
@@ -168,7 +168,7 @@ async fn database_before_trace_files(dir: &Path) -> PathBuf {
     for entry in std::fs::read_dir(source).unwrap() {
         let path = entry.unwrap().path();
         let name = path.file_name().unwrap().to_string_lossy().into_owned();
-        if name.as_str() < "20261217060000" {
+        if name.as_str() < "20261217070000" {
             std::fs::copy(&path, migrations.join(&name)).unwrap();
         }
     }
