@@ -10,8 +10,8 @@
 //! submit paper-PID runs with full lossless traces back to back and read each one back once it
 //! is done (the run, then four channels of its trace at full resolution), so readers overlap the writes all the time (what
 //! starved the old passive checkpoints); a 429 makes a client wait 20 ms. A monitor samples the
-//! WAL's size every 20 ms. At the end it prints the largest WAL seen, the database size, the runs
-//! stored and the bytes per run, and fails (exit 1) if the WAL passed the limit, any request got
+//! WAL's size every 20 ms. At the end it prints the largest WAL seen, the database's and the
+//! trace files' sizes, the runs stored and the bytes per run (database + WAL + trace files), and fails (exit 1) if the WAL passed the limit, any request got
 //! a 5xx or a transport error, or fewer than `--min-runs` (100) runs were stored.
 
 use std::path::{Path, PathBuf};
@@ -226,19 +226,26 @@ async fn main() {
     let elapsed = started.elapsed().as_secs_f64();
     let runs = stored.load(Ordering::Relaxed);
     let database = file_bytes(&server.database);
+    let traces = rovlab_server::store::directory_bytes(&rovlab_server::store::default_trace_dir(
+        &server.database,
+    ));
     let largest = largest_wal.load(Ordering::Relaxed) as f64 / 1e6;
     println!(
-        "| WAL limit | largest WAL | database | runs stored and read back | bytes per run |\n|---|---|---|---|---|\n\
-         | {:.0} MB | {largest:.1} MB | {:.1} MB | {runs} in {elapsed:.0} s ({:.1}/s) | {:.0} kB |",
+        "| WAL limit | largest WAL | database | trace files | runs stored and read back | bytes per run |\n|---|---|---|---|---|---|\n\
+         | {:.0} MB | {largest:.1} MB | {:.1} MB | {:.1} MB | {runs} in {elapsed:.0} s ({:.1}/s) | {:.0} kB |",
         options.max_wal_mb,
         database as f64 / 1e6,
+        traces as f64 / 1e6,
         runs as f64 / elapsed,
-        (database + file_bytes(&wal)) as f64 / runs.max(1) as f64 / 1e3,
+        (database + file_bytes(&wal) + traces) as f64 / runs.max(1) as f64 / 1e3,
     );
+    // The trace chunks are files of their own (SQLite trace files): only the rows go through the WAL.
     let written_mb = (database + file_bytes(&wal)) as f64 / 1e6;
     if written_mb < 2.0 * options.max_wal_mb {
         println!(
-            "note: only {written_mb:.0} MB were written, under twice the limit: a light test of the bound on this machine"
+            "note: only {written_mb:.0} MB went through the WAL (the {:.0} MB of trace chunks are files), \
+             under twice the limit: a light test of the bound on this machine",
+            traces as f64 / 1e6
         );
     }
     let mut failed = false;

@@ -149,12 +149,7 @@ async fn open_service(config: &Config) -> anyhow::Result<Service> {
         config.trace_dir.as_deref(),
     )
     .await
-    .with_context(|| {
-        format!(
-            "opening the database {}",
-            crate::store::Location::parse(&config.database).redacted()
-        )
-    })?;
+    .with_context(|| format!("opening the database {}", location.redacted()))?;
     let reaped = queue::reap_expired(&store, config.max_attempts)
         .await
         .context("re-queueing expired leases")?;
