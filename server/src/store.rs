@@ -773,46 +773,24 @@ impl SqliteStore {
         rows.iter().map(|row| row.try_get("detail")).collect()
     }
 
-    /// The named metrics of every run of an experiment, by run id, in one query: SI values, and
-    /// the paper-unit ones too with `with_paper` (each a primary-key lookup). The runs are the
-    /// outer loop (`CROSS JOIN`), and a run's metrics are read by primary key (`NOT INDEXED`),
-    /// where all of them are side by side: left to itself the planner had walked an index by
-    /// metric name over every run in the database (the 26 names of a table, 100 000 runs) and
-    /// looked each one's experiment up: 1.7 s of CPU instead of 0.27 s in `sqlite3`.
+    /// The named metrics of every run of an experiment, by run id, in one query
+    /// ([`experiment_metrics_query`]): SI values, and the paper-unit ones too with `with_paper`.
     pub async fn metrics_of_experiment(
         &self,
         experiment_id: &str,
         names: &[String],
         with_paper: bool,
     ) -> DbResult<std::collections::HashMap<String, Vec<MetricRow>>> {
-        let units = if with_paper {
-            r#"["si","paper"]"#
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        let units: &[&str] = if with_paper {
+            &["si", "paper"]
         } else {
-            r#"["si"]"#
+            &["si"]
         };
-        let rows = sqlx::query(
-            "SELECT m.run_id, m.units, m.name, m.value FROM runs r \
-             CROSS JOIN metrics m NOT INDEXED ON m.run_id = r.id \
-             WHERE r.experiment_id = ? AND m.units IN (SELECT value FROM json_each(?)) \
-               AND m.name IN (SELECT value FROM json_each(?))",
-        )
-        .bind(experiment_id)
-        .bind(units)
-        .bind(serde_json::to_string(names).unwrap_or_default())
-        .fetch_all(&self.reader)
-        .await?;
         let mut by_run: std::collections::HashMap<String, Vec<MetricRow>> =
             std::collections::HashMap::new();
-        for row in &rows {
-            let units: String = row.try_get("units")?;
-            by_run
-                .entry(row.try_get("run_id")?)
-                .or_default()
-                .push(MetricRow {
-                    name: row.try_get("name")?,
-                    paper: units == "paper",
-                    value: row.try_get("value")?,
-                });
+        for (run_id, metric) in self.metrics_in_units(experiment_id, units, &names).await? {
+            by_run.entry(run_id).or_default().push(metric);
         }
         Ok(by_run)
     }
@@ -1222,12 +1200,18 @@ where
     query
 }
 
-/// The named metrics (both unit systems) of an experiment's runs, after `prefix` (empty, or
+/// The named metrics in `units` of an experiment's runs, after `prefix` (empty, or
 /// `EXPLAIN QUERY PLAN `). `CROSS JOIN` keeps `runs` the outer loop (SQLite's documented way to
-/// fix the join order): the runs come from `runs_by_experiment_columns` (their ids are in it: no
-/// run row is read), then each run's metrics by primary key, where a run's rows are side by side.
-/// Migration `20261217061000` dropped the index by name and run that this read before: it cost
-/// every stored result ~42 leaf-page writes, for ~10-30 ms less on this query.
+/// fix the join order; left to itself the planner had walked an index by metric name over every
+/// run in the database and looked each one's experiment up: 1.7 s instead of 55 ms for 10 000
+/// runs of an experiment among 100 000): the runs come from `runs_by_experiment_columns` (their ids are in it: no
+/// run row is read), then each run's metrics as one range of the primary key: `+` before the
+/// units and the name keeps them out of the key's search, so a run's metrics are one seek and a
+/// read through its ~40 rows, filtered, instead of a seek per unit system and name (52 for a
+/// table's 26 names in both units; in `sqlite3` over the 10 000 runs of the queries bench's
+/// experiment, 0.08-0.12 s instead of 0.35-0.60 s for the same 359 360 rows). Migration
+/// `20261217061000` dropped the index by name and run that this read before: it cost every
+/// stored result ~42 leaf-page writes.
 fn experiment_metrics_query(
     prefix: &str,
     experiment_id: &str,
@@ -1240,12 +1224,12 @@ fn experiment_metrics_query(
     ));
     query
         .push_bind(experiment_id.to_owned())
-        .push(" AND m.units IN (");
+        .push(" AND +m.units IN (");
     let mut separated = query.separated(", ");
     for units in units {
         separated.push_bind((*units).to_owned());
     }
-    query.push(") AND m.name IN (");
+    query.push(") AND +m.name IN (");
     let mut separated = query.separated(", ");
     for name in names {
         separated.push_bind((*name).to_owned());

@@ -106,7 +106,8 @@ async fn every_list_filter_searches_an_index() {
     }
 
     // A comparison table's metrics: the experiment's runs from the experiment index, then each
-    // run's metrics by primary key (not every run's metric of that name, looked up by run).
+    // run's metrics as one range of the primary key (not every run's metric of that name, looked
+    // up by run; not a seek per units and name).
     let plan = store
         .experiment_metrics_plan(
             &fixture.large_experiment_id,
@@ -123,9 +124,8 @@ async fn every_list_filter_searches_an_index() {
     );
     assert!(
         plan.iter()
-            .any(|step| step
-                .starts_with("SEARCH m USING PRIMARY KEY (run_id=? AND units=? AND name=?)")),
-        "table metrics: each metric by its whole key: {text}"
+            .any(|step| step == "SEARCH m USING PRIMARY KEY (run_id=?)"),
+        "table metrics: each run's metrics as one range of the key: {text}"
     );
     assert_eq!(plan.len(), 2, "table metrics: no other step: {text}");
     // Metric columns: one query, a row per run. The runs' own columns come from the index alone
