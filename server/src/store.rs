@@ -1201,17 +1201,18 @@ where
 }
 
 /// The named metrics in `units` of an experiment's runs, after `prefix` (empty, or
-/// `EXPLAIN QUERY PLAN `). `CROSS JOIN` keeps `runs` the outer loop (SQLite's documented way to
-/// fix the join order; left to itself the planner had walked an index by metric name over every
-/// run in the database and looked each one's experiment up: 1.7 s instead of 55 ms for 10 000
-/// runs of an experiment among 100 000): the runs come from `runs_by_experiment_columns` (their ids are in it: no
-/// run row is read), then each run's metrics as one range of the primary key: `+` before the
-/// units and the name keeps them out of the key's search, so a run's metrics are one seek and a
-/// read through its ~40 rows, filtered, instead of a seek per unit system and name (52 for a
-/// table's 26 names in both units; in `sqlite3` over the 10 000 runs of the queries bench's
-/// experiment, 0.08-0.12 s instead of 0.35-0.60 s for the same 359 360 rows). Migration
-/// `20261217061000` dropped the index by name and run that this read before: it cost every
-/// stored result ~42 leaf-page writes.
+/// `EXPLAIN QUERY PLAN `).
+///
+/// `CROSS JOIN` keeps `runs` the outer loop (SQLite's documented way to fix the join order; left
+/// to itself the planner had walked an index by metric name over every run in the database and
+/// looked each one's experiment up: 1.7 s instead of 55 ms for 10 000 runs of an experiment among
+/// 100 000). The runs come from `runs_by_experiment_columns` (their ids are in it: no run row is
+/// read), then each run's metrics as one range of the primary key: `+` before the units and the
+/// name keeps them out of the key's search, so a run's metrics are one seek and a read through
+/// its ~40 rows, filtered, instead of a seek per unit system and name (52 for a table's 26 names
+/// in both units; in `sqlite3` over the 10 000 runs of the queries bench's experiment, 0.08-0.12 s
+/// instead of 0.35-0.60 s for the same 359 360 rows). Migration `20261217061000` dropped the
+/// index by name and run that this read before: it cost every stored result ~42 leaf-page writes.
 fn experiment_metrics_query(
     prefix: &str,
     experiment_id: &str,
