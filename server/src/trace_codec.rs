@@ -336,8 +336,10 @@ fn residuals(values: &[f64], order: u8) -> Vec<u64> {
 }
 
 /// [`residuals`] byte-shuffled (see [`shuffle`]) into `out`. The words of [`SHUFFLE_BLOCK`] rows
-/// at a time are computed on the stack and written out plane by plane: eight sequential
-/// (vectorised) stores instead of eight scattered byte stores per sample.
+/// at a time are computed on the stack, then eight at a time transposed as an 8×8 byte matrix
+/// ([`transpose_bytes`]) so that each plane gets one 8-byte store per eight rows: writing the
+/// planes a byte at a time (a shift and a narrowing per byte, even vectorised) cost as much as
+/// the prediction in `perf`.
 #[inline(always)]
 fn shuffle_residuals<const N: usize>(values: &[f64], out: &mut [u8]) {
     let n = values.len();
@@ -346,12 +348,44 @@ fn shuffle_residuals<const N: usize>(values: &[f64], out: &mut [u8]) {
     for first in (0..n).step_by(SHUFFLE_BLOCK) {
         let words = &mut block[..SHUFFLE_BLOCK.min(n - first)];
         residual_words::<N>(values, first, words);
+        let whole = words.len() / 8 * 8;
+        for (group, eight) in words[..whole].chunks_exact(8).enumerate() {
+            let mut rows: [u64; 8] = eight.try_into().expect("eight words");
+            transpose_bytes(&mut rows);
+            let at = first + 8 * group;
+            for (k, plane) in rows.iter().enumerate() {
+                out[k * n + at..k * n + at + 8].copy_from_slice(&plane.to_le_bytes());
+            }
+        }
         for (k, plane) in out.chunks_exact_mut(n).enumerate() {
             let shift = 8 * k as u32;
-            for (byte, word) in plane[first..first + words.len()].iter_mut().zip(&*words) {
+            let tail = &mut plane[first + whole..first + words.len()];
+            for (byte, word) in tail.iter_mut().zip(&words[whole..]) {
                 *byte = (word >> shift) as u8;
             }
         }
+    }
+}
+
+/// Transposes the 8×8 byte matrix whose row i is `rows[i]` (byte k little-endian: column k), so
+/// that afterwards `rows[k]` holds byte k of every former row, in row order. Three rounds of
+/// masked swaps: 1-byte, 2-byte and 4-byte blocks.
+#[inline(always)]
+fn transpose_bytes(rows: &mut [u64; 8]) {
+    #[inline(always)]
+    fn swap(rows: &mut [u64; 8], a: usize, b: usize, shift: u32, mask: u64) {
+        let t = ((rows[a] >> shift) ^ rows[b]) & mask;
+        rows[b] ^= t;
+        rows[a] ^= t << shift;
+    }
+    for a in [0, 2, 4, 6] {
+        swap(rows, a, a + 1, 8, 0x00FF_00FF_00FF_00FF);
+    }
+    for a in [0, 1, 4, 5] {
+        swap(rows, a, a + 2, 16, 0x0000_FFFF_0000_FFFF);
+    }
+    for a in [0, 1, 2, 3] {
+        swap(rows, a, a + 4, 32, 0x0000_0000_FFFF_FFFF);
     }
 }
 
@@ -453,6 +487,18 @@ mod tests {
                 )
             })
             .collect()
+    }
+
+    #[test]
+    fn the_byte_transpose_moves_byte_k_of_row_i_to_byte_i_of_row_k() {
+        let mut rows: [u64; 8] = std::array::from_fn(|i| {
+            u64::from_le_bytes(std::array::from_fn(|k| (16 * i + k) as u8))
+        });
+        transpose_bytes(&mut rows);
+        for (k, row) in rows.iter().enumerate() {
+            let expected: [u8; 8] = std::array::from_fn(|i| (16 * i + k) as u8);
+            assert_eq!(row.to_le_bytes(), expected, "row {k}");
+        }
     }
 
     #[test]
