@@ -18,7 +18,7 @@ use tracing::{Instrument, info, info_span, warn};
 use rovlab_sim::experiment::channels::ChannelSet;
 use rovlab_sim::experiment::scenario::ControllerSpec;
 use rovlab_sim::experiment::trace::Trace;
-use rovlab_sim::{Outcome, RunResult, Scenario, parse_scenario};
+use rovlab_sim::{Outcome, Recording, RunResult, Scenario, parse_scenario};
 
 use crate::domain::{RunOutcome, RunStatus, TraceRetention};
 use crate::queue::{self, Claim, EncodedSeries, FinishedRun, Renewal};
@@ -357,7 +357,12 @@ fn simulate(
         ),
         Ok(scenario) => {
             let mut stop = progress_reporter(control, events, run_id, started, time_limit);
-            rovlab_sim::run_with(scenario, &mut stop)
+            // A trace that will not be stored is not recorded either.
+            let recording = match encoding.trace.stride() {
+                Some(_) => Recording::Trace,
+                None => Recording::MetricsOnly,
+            };
+            rovlab_sim::run_recording(scenario, &mut stop, recording)
                 .map_err(|error| format!("the stored scenario is invalid: {error}"))
         }
         Err(error) => Err(format!("the stored scenario is invalid: {error}")),

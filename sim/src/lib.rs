@@ -31,4 +31,4 @@ pub mod stopwatch;
 pub use error::SpecError;
 
 pub use experiment::scenario::{Scenario, parse_scenario};
-pub use experiment::simulation::{Outcome, RunResult, run, run_with};
+pub use experiment::simulation::{Outcome, Recording, RunResult, run, run_recording, run_with};

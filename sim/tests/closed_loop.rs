@@ -3,7 +3,7 @@
 use rovlab_sim::experiment::presets::{self, PICKUP_TIME_S};
 use rovlab_sim::experiment::scenario::{ControllerSpec, EventHandling, Scenario};
 use rovlab_sim::reference::{MinimumSnapSpec, TrajectorySpec, Waypoint};
-use rovlab_sim::{Outcome, parse_scenario, run, run_with};
+use rovlab_sim::{Outcome, Recording, parse_scenario, run, run_recording, run_with};
 
 fn paper(controller: &str) -> Scenario {
     presets::preset("paper", Some(controller), None).unwrap()
@@ -283,4 +283,38 @@ fn a_missing_field_is_named_itself_not_its_parent() {
         err.field == "stability" || err.field == "simulation.step_s",
         "{err}"
     );
+}
+
+/// A run that keeps no trace is the same run: every metric but the wall-clock ones (the
+/// `*_seconds*` timings of the run, the controller and the solver) has the traced run's bits, and only the trace's rows are left out: the paper
+/// runs (the sphere picked up mid-run) of PID, MPC and MF-HOSMC, which goes unstable.
+#[test]
+fn a_metrics_only_run_has_the_metrics_of_the_traced_run_and_no_trace_rows() {
+    for controller in ["pid", "mf_hosmc", "mpc"] {
+        let scenario = paper(controller);
+        let traced = run(&scenario).unwrap();
+        let bare = run_recording(&scenario, &mut |_| false, Recording::MetricsOnly).unwrap();
+        assert_eq!(bare.outcome, traced.outcome, "{controller}");
+        let unstable = matches!(traced.outcome, Outcome::Unstable { .. });
+        assert_eq!(unstable, controller == "mf_hosmc", "{controller}");
+        assert_eq!(bare.trace.columns, traced.trace.columns, "{controller}");
+        assert!(traced.trace.len() > 7000, "{controller}");
+        assert_eq!(bare.trace.len(), 0, "{controller}");
+        assert!(bare.trace.data.iter().all(Vec::is_empty), "{controller}");
+        for units in [
+            (&bare.metrics.values, &traced.metrics.values),
+            (&bare.metrics.paper_units, &traced.metrics.paper_units),
+        ] {
+            let (bare, traced) = units;
+            assert_eq!(
+                bare.keys().collect::<Vec<_>>(),
+                traced.keys().collect::<Vec<_>>(),
+                "{controller}"
+            );
+            for (name, value) in traced.iter().filter(|(n, _)| !n.contains("_seconds")) {
+                assert_eq!(bare[name].to_bits(), value.to_bits(), "{controller} {name}");
+            }
+        }
+        assert_eq!(bare.series.len(), traced.series.len(), "{controller}");
+    }
 }

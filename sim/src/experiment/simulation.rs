@@ -90,6 +90,18 @@ pub struct RunResult {
     pub series: Vec<Series>,
 }
 
+/// What a run keeps of its trace. Not part of the scenario: it changes what the caller gets back,
+/// never what is simulated (the metrics are computed from every step either way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Recording {
+    /// Every logged row (every `simulation.trace_decimation`-th step and the last).
+    #[default]
+    Trace,
+    /// No trace rows at all (the columns are named, with no rows): for a caller that stores
+    /// metrics only, which then neither writes ~40 values per step nor holds ~2 MB per run.
+    MetricsOnly,
+}
+
 /// Run a scenario to its end.
 pub fn run(scenario: &Scenario) -> Result<RunResult, SpecError> {
     run_with(scenario, &mut |_| false)
@@ -100,6 +112,15 @@ pub fn run_with(
     scenario: &Scenario,
     should_stop: &mut dyn FnMut(Progress) -> bool,
 ) -> Result<RunResult, SpecError> {
+    run_recording(scenario, should_stop, Recording::Trace)
+}
+
+/// [`run_with`], keeping what `recording` says of the trace.
+pub fn run_recording(
+    scenario: &Scenario,
+    should_stop: &mut dyn FnMut(Progress) -> bool,
+    recording: Recording,
+) -> Result<RunResult, SpecError> {
     scenario.validate()?;
     if matches!(scenario.controller, ControllerSpec::External(_)) {
         return Err(SpecError::new(
@@ -107,7 +128,7 @@ pub fn run_with(
             "an external controller runs only with its client attached (the Cosim stream, or ExternalRun)",
         ));
     }
-    let mut simulation = Simulation::new(scenario)?;
+    let mut simulation = Simulation::new(scenario, recording)?;
     Ok(simulation.run(should_stop))
 }
 
@@ -201,6 +222,7 @@ struct Simulation<'a> {
     stopwatch: Stopwatch,
     /// The trace's columns, written at each logged sample.
     channels: ChannelSet,
+    recording: Recording,
     trace: Trace,
     /// Logged rows on their way to `trace`.
     pending_rows: RowBlock,
@@ -217,7 +239,7 @@ struct Simulation<'a> {
 }
 
 impl<'a> Simulation<'a> {
-    fn new(scenario: &'a Scenario) -> Result<Self, SpecError> {
+    fn new(scenario: &'a Scenario, recording: Recording) -> Result<Self, SpecError> {
         let environment = &scenario.environment;
         let nominal_body = RigidBody::vehicle(&scenario.vehicle, environment);
         let thrusters = Thrusters::new(&scenario.vehicle.thrusters);
@@ -286,8 +308,12 @@ impl<'a> Simulation<'a> {
             stopwatch,
             trace: Trace::new(
                 channels.names(),
-                steps / scenario.simulation.trace_decimation + 2,
+                match recording {
+                    Recording::Trace => steps / scenario.simulation.trace_decimation + 2,
+                    Recording::MetricsOnly => 0,
+                },
             ),
+            recording,
             pending_rows: channels.row_block(),
             channels,
             current_process: CurrentProcess::new(
@@ -847,7 +873,8 @@ impl<'a> Simulation<'a> {
             state[3],
             state[4],
         );
-        if !k.is_multiple_of(self.scenario.simulation.trace_decimation) && !last {
+        let logged = k.is_multiple_of(self.scenario.simulation.trace_decimation) || last;
+        if !logged || self.recording == Recording::MetricsOnly {
             return;
         }
         // The trace's `thrust_*` is what the motors gave (the thrust state under thruster dynamics).

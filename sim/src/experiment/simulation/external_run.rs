@@ -4,8 +4,8 @@
 //! so a client that computes what a built-in controller computes gets the same trace.
 
 use super::{
-    Actuation, Augmented, CONTROLLER_TIMING_EVERY, ControlView, Outcome, Progress, RunResult,
-    Simulation, THRUST_STATE, dynamics_out_of_range,
+    Actuation, Augmented, CONTROLLER_TIMING_EVERY, ControlView, Outcome, Progress, Recording,
+    RunResult, Simulation, THRUST_STATE, dynamics_out_of_range,
 };
 use crate::control::external::{ActionError, ActionKind, FORCE_LEN, check_action};
 use crate::control::tracking_error;
@@ -114,7 +114,7 @@ impl<'a> ExternalRun<'a> {
             return Err(SpecError::new("controller.type", "must be external"));
         };
         let kind = settings.action;
-        let mut simulation = Simulation::new(scenario)?;
+        let mut simulation = Simulation::new(scenario, Recording::Trace)?;
         let started = simulation.stopwatch.seconds();
         let state = simulation.initial_state();
         let thrusters = scenario.vehicle.thrusters.count();
