@@ -4,12 +4,19 @@
 //! The writer never checkpoints on commit (`wal_autocheckpoint = 0`: a checkpoint after a commit
 //! would stall every submission queued behind it). Instead [`Store::maintain`], called every few
 //! hundred milliseconds, first copies the WAL into the database from a connection of its own
-//! (`PASSIVE`: it never blocks the writer), and once the WAL file passes [`WAL_RESTART_BYTES`]
-//! asks the writer for a `RESTART` checkpoint: it waits (at most [`RESTART_WAIT`]) for readers
-//! on older snapshots to finish, copies what the passive pass could not, and makes the next
-//! commit write the WAL from its start again, so the file stops growing; `journal_size_limit`
-//! then cuts it back. A passive checkpoint alone can be starved for ever by overlapping readers
-//! (a 2.59 GB WAL after 3000 runs read back while they were written).
+//! (`PASSIVE`: it never blocks the writer), and once the WAL holds more than
+//! [`WAL_RESTART_BYTES`] asks the writer for a `RESTART` checkpoint: it waits (at most
+//! [`RESTART_WAIT`]) for readers on older snapshots to finish, copies what the passive pass could
+//! not, and makes the next commit write the WAL from its start again, so the file stops growing.
+//! A passive checkpoint alone can be starved for ever by overlapping readers (a 2.59 GB WAL after
+//! 3000 runs read back while they were written).
+//!
+//! The file is then reused from its start, not cut back: `journal_size_limit` is
+//! [`JOURNAL_SIZE_LIMIT_BYTES`], the bound the load test holds it to. SQLite cuts the file back
+//! inside the commit that follows a restart, on the writer's thread, and on a filesystem mounted
+//! with `discard` (this machine's ext4) freeing its blocks waits for the device: with a 16 MB
+//! limit each cut held the writer, and every submission behind it, for 25-40 ms (`perf`:
+//! `walLimitSize` → `ftruncate` → `blkdev_issue_discard`).
 //!
 //! The database is in `auto_vacuum = INCREMENTAL` mode: pages freed by deletions go to a free
 //! list that [`Store::maintain`] hands back to the filesystem [`VACUUM_PAGES_PER_PASS`] at a
@@ -22,10 +29,13 @@ use sqlx::Row;
 
 use super::{DbResult, SqliteStore};
 
-/// A WAL file over this size gets a `RESTART` checkpoint from the writer.
+/// A WAL holding more than this gets a `RESTART` checkpoint from the writer.
 pub const WAL_RESTART_BYTES: u64 = 16 << 20;
-/// What the WAL file is truncated to after a restart (`PRAGMA journal_size_limit`).
-pub const JOURNAL_SIZE_LIMIT_BYTES: u64 = 16 << 20;
+/// What the WAL file is cut back to after a restart when it is larger (`PRAGMA
+/// journal_size_limit`); a smaller file is reused as it is (see the module docs).
+pub const JOURNAL_SIZE_LIMIT_BYTES: u64 = 64 << 20;
+/// Bytes of one WAL frame: a 4 KiB page (the store's page size) and its 24-byte header.
+const WAL_FRAME_BYTES: u64 = 4096 + 24;
 /// Longest time a `RESTART` checkpoint waits for readers on older snapshots; the writer is
 /// held meanwhile, so it is short, and a busy checkpoint is simply tried again next pass.
 pub const RESTART_WAIT: Duration = Duration::from_millis(50);
@@ -57,12 +67,13 @@ pub fn wal_path(database: &Path) -> PathBuf {
 impl SqliteStore {
     /// Checkpoints the WAL and returns freed pages; see the module docs.
     pub async fn maintain(&self) -> DbResult<Maintenance> {
-        self.checkpoint().await?;
+        let frames = self.checkpoint_frames().await?;
         let mut done = Maintenance {
             wal_bytes: self.wal_bytes(),
             ..Default::default()
         };
-        if done.wal_bytes > WAL_RESTART_BYTES {
+        // What the WAL holds, not the file's size: the file keeps its size after a restart.
+        if frames * WAL_FRAME_BYTES > WAL_RESTART_BYTES {
             done.restarted = self.restart_wal().await?;
             done.wal_bytes = self.wal_bytes();
         }
@@ -73,10 +84,16 @@ impl SqliteStore {
     /// Copies committed pages from the WAL into the database without blocking the writer
     /// (`PASSIVE`, on a connection of its own).
     pub async fn checkpoint(&self) -> DbResult<()> {
-        sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
-            .execute(&self.checkpointer)
-            .await
-            .map(|_| ())
+        self.checkpoint_frames().await.map(drop)
+    }
+
+    /// [`Self::checkpoint`], returning the frames the WAL held as the pass began.
+    async fn checkpoint_frames(&self) -> DbResult<u64> {
+        let row = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
+            .fetch_one(&self.checkpointer)
+            .await?;
+        // (busy, frames in the WAL, frames copied into the database); -1 outside WAL mode.
+        Ok(u64::try_from(row.try_get::<i64, _>(1)?).unwrap_or(0))
     }
 
     /// A `RESTART` checkpoint on the writer connection, waiting at most [`RESTART_WAIT`] for
