@@ -12,8 +12,10 @@
 //! its parent) before the transaction that names it commits (see `queue::finish_many`); "stored
 //! done" still means durable. One flush per file: a new file's name is made durable by the
 //! `fdatasync` of its contents on Linux's journalling filesystems (ext4, XFS: the create is in the
-//! journal transaction that the flush commits), and a second one, of the directory, measured
-//! another ~4 ms of waiting per run on this machine's disk. The name carries the attempt's claim
+//! journal transaction that the flush commits), and on ext4 without a journal (this machine's
+//! root: `ext4_fsync_nojournal` in `perf`) by that flush too, which writes the new entry's
+//! directory itself (`ext4_sync_parent`); a second flush, of the directory, measured another
+//! ~4 ms of waiting per run on this machine's disk. POSIX promises neither. The name carries the attempt's claim
 //! token, so an attempt whose lease expired never overwrites the file of the attempt that
 //! committed; the result of a claim that is no longer current removes its file, and so does the
 //! reaper for the attempts whose leases it ends. A write that fails removes what it wrote.
