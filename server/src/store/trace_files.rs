@@ -31,7 +31,7 @@
 
 use std::collections::HashSet;
 use std::fs::{self, File, OpenOptions};
-use std::io::{self, Write};
+use std::io::{self, IoSlice, Write};
 use std::path::{Path, PathBuf};
 
 use crate::trace_codec::EncodedTrace;
@@ -236,10 +236,31 @@ fn write_synced(path: &Path, trace: &EncodedTrace) -> io::Result<()> {
         .create(true)
         .truncate(true)
         .open(path)?;
-    for chunk in &trace.chunks {
-        file.write_all(&chunk.data)?;
-    }
+    let mut slices: Vec<IoSlice> = trace
+        .chunks
+        .iter()
+        .map(|chunk| IoSlice::new(&chunk.data))
+        .collect();
+    write_all_vectored(&mut file, &mut slices)?;
     file.sync_data()
+}
+
+/// Every byte of `slices`, in order, in as few `writev` calls as the kernel takes (std's
+/// `write_all_vectored` is unstable). One call for a whole trace, not one `write` per chunk: each
+/// `write` to an ext4 file also updates its inode's times and size, ~30 times per trace (~0.1 ms of
+/// system time per file on this machine, see the README's throughput notes). std passes at most
+/// `IOV_MAX` slices a call; the loop writes the rest.
+fn write_all_vectored(file: &mut File, mut slices: &mut [IoSlice<'_>]) -> io::Result<()> {
+    IoSlice::advance_slices(&mut slices, 0);
+    while !slices.is_empty() {
+        match file.write_vectored(slices) {
+            Ok(0) => return Err(io::ErrorKind::WriteZero.into()),
+            Ok(written) => IoSlice::advance_slices(&mut slices, written),
+            Err(error) if error.kind() == io::ErrorKind::Interrupted => {}
+            Err(error) => return Err(error),
+        }
+    }
+    Ok(())
 }
 
 fn sync_dirs<'a>(dirs: impl Iterator<Item = &'a Path>) -> io::Result<()> {
@@ -292,6 +313,23 @@ mod tests {
             assert_eq!(files.read(&name, offset, length).unwrap(), chunk.data);
         }
         assert_eq!(files.bytes(), file_bytes(&trace));
+    }
+
+    #[test]
+    fn a_trace_of_more_chunks_than_one_writev_takes_is_written_whole() {
+        // IOV_MAX is 1024 on Linux: 1500 chunks take at least two calls.
+        let columns = vec!["t".to_string()];
+        let t: Vec<f64> = (0..1500 * 4).map(|i| f64::from(i) * 0.25).collect();
+        let trace = encode_trace(&columns, &[t], 4, &[]);
+        assert_eq!(trace.chunks.len(), 1500);
+        let dir = tempfile::tempdir().unwrap();
+        let files = TraceFiles::new(dir.path().join("db.traces"));
+        let name = file_name("run_1", "claim_a");
+        files.write(&name, &trace).unwrap();
+        assert!(files.is_written(&name, file_bytes(&trace)));
+        for (chunk, (offset, length)) in trace.chunks.iter().zip(layout(&trace)) {
+            assert_eq!(files.read(&name, offset, length).unwrap(), chunk.data);
+        }
     }
 
     #[test]
