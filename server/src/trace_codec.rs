@@ -97,16 +97,16 @@ impl EncodedTrace {
 /// Encodes a column-major trace (`data[channel][row]`), leaving out the channels named in
 /// `derived`. Channels shorter than the longest are stored with their own length: the codec does
 /// not pad.
-pub fn encode_trace(
+pub fn encode_trace<V: AsRef<[f64]>>(
     columns: &[String],
-    data: &[Vec<f64>],
+    data: &[V],
     chunk_rows: usize,
     derived: &[String],
 ) -> EncodedTrace {
     let chunk_rows = chunk_rows.max(1);
-    let row_count = data.iter().map(Vec::len).max().unwrap_or(0);
+    let row_count = data.iter().map(|v| v.as_ref().len()).max().unwrap_or(0);
     let mut chunks = Vec::new();
-    for (channel, values) in data.iter().enumerate() {
+    for (channel, values) in data.iter().map(AsRef::as_ref).enumerate() {
         if columns
             .get(channel)
             .is_some_and(|name| derived.contains(name))
@@ -703,19 +703,17 @@ mod paper_run {
         for controller in rovlab_sim::experiment::presets::PAPER_CONTROLLERS {
             let scenario =
                 rovlab_sim::experiment::presets::preset("paper", Some(controller), None).unwrap();
-            let result = rovlab_sim::run(&scenario).unwrap();
-            let derived = crate::worker::derivable_channels(&scenario, &result.trace);
+            // As the worker records and stores it: without the derived channels.
+            let recording = rovlab_sim::Recording::StoredChannels;
+            let result = rovlab_sim::run_recording(&scenario, &mut |_| false, recording).unwrap();
+            let (columns, data, derived) = crate::worker::stored_columns(&scenario, &result.trace);
             assert_eq!(
                 derived,
                 rovlab_sim::experiment::trace::DERIVED_CHANNELS,
                 "{controller}"
             );
-            let encoded = encode_trace(
-                &result.trace.columns,
-                &result.trace.data,
-                DEFAULT_CHUNK_ROWS,
-                &derived,
-            );
+            assert_eq!(columns, rovlab_sim::experiment::trace::trace_columns(), "{controller}");
+            let encoded = encode_trace(&columns, &data, DEFAULT_CHUNK_ROWS, &derived);
             println!(
                 "paper {controller} trace: {} bytes stored of {} ({:.2}x; {} channels stored, {} derived on read)",
                 encoded.stored_bytes(),
@@ -743,8 +741,8 @@ mod paper_run {
             "70 s at 100 Hz, both ends included"
         );
         let started = std::time::Instant::now();
-        let derived = crate::worker::derivable_channels(&scenario, trace);
-        let encoded = encode_trace(&trace.columns, &trace.data, DEFAULT_CHUNK_ROWS, &derived);
+        let (columns, data, derived) = crate::worker::stored_columns(&scenario, trace);
+        let encoded = encode_trace(&columns, &data, DEFAULT_CHUNK_ROWS, &derived);
         let elapsed = started.elapsed();
         println!(
             "paper PID trace: {} channels x {} rows, {} bytes raw, {} bytes stored ({:.2}x), encoded in {elapsed:?}",

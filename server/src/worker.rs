@@ -357,9 +357,10 @@ fn simulate(
         ),
         Ok(scenario) => {
             let mut stop = progress_reporter(control, events, run_id, started, time_limit);
-            // A trace that will not be stored is not recorded either.
+            // What will not be stored is not recorded either: the derived channels (rebuilt on
+            // read), or with metrics only the whole trace.
             let recording = match encoding.trace.stride() {
-                Some(_) => Recording::Trace,
+                Some(_) => Recording::StoredChannels,
                 None => Recording::MetricsOnly,
             };
             rovlab_sim::run_recording(scenario, &mut stop, recording)
@@ -598,15 +599,29 @@ pub(crate) fn failed(error: String, wall_time: Duration) -> FinishedRun {
     }
 }
 
-/// The channels that need not be stored: the derived ones of the run's channel set, which
-/// [`derive_channels`](rovlab_sim::experiment::trace::derive_channels) rebuilds on read, to the bit
-/// (a unit test of the core, `derived_channels_rebuild_every_preset_bit_for_bit`, holds it to that).
-pub(crate) fn derivable_channels(scenario: &Scenario, trace: &Trace) -> Vec<String> {
-    ChannelSet::for_scenario(scenario)
-        .derived_names()
+/// A trace's columns as stored: the names of the run's channel set in its order, each recorded
+/// one with its values and each derived one with none, and the derived names. The derived
+/// channels are never stored: [`derive_channels`](rovlab_sim::experiment::trace::derive_channels)
+/// rebuilds them on read, to the bit (a unit test of the core,
+/// `derived_channels_rebuild_every_preset_bit_for_bit`, holds it to that). `trace` holds them
+/// ([`Recording::Trace`], an external run's) or not ([`Recording::StoredChannels`]): either is
+/// stored alike.
+pub(crate) fn stored_columns<'t>(
+    scenario: &Scenario,
+    trace: &'t Trace,
+) -> (Vec<String>, Vec<&'t [f64]>, Vec<String>) {
+    let set = ChannelSet::for_scenario(scenario);
+    let derived = set.derived_names();
+    let (columns, data) = set
+        .names()
         .into_iter()
-        .filter(|name| trace.column(name).is_some())
-        .collect()
+        .filter_map(|name| match trace.column(&name) {
+            _ if derived.contains(&name) => Some((name, &[][..])),
+            Some(values) => Some((name, values)),
+            None => None,
+        })
+        .unzip();
+    (columns, data, derived)
 }
 
 /// The stored form of a result: status, outcome, metric rows, the encoded trace and series.
@@ -670,11 +685,10 @@ pub(crate) fn encode_result(
     );
     let stride = encoding.trace.stride();
     let trace = stride.map(|stride| {
-        let derived = derivable_channels(scenario, &result.trace);
-        let columns = &result.trace.columns;
-        match decimated(&result.trace.data, stride) {
-            None => encode_trace(columns, &result.trace.data, DEFAULT_CHUNK_ROWS, &derived),
-            Some(data) => encode_trace(columns, &data, DEFAULT_CHUNK_ROWS, &derived),
+        let (columns, data, derived) = stored_columns(scenario, &result.trace);
+        match decimated(&data, stride) {
+            None => encode_trace(&columns, &data, DEFAULT_CHUNK_ROWS, &derived),
+            Some(data) => encode_trace(&columns, &data, DEFAULT_CHUNK_ROWS, &derived),
         }
     });
     let series = result
@@ -703,7 +717,7 @@ pub(crate) fn encode_result(
 
 /// Rows 0, k, 2k, ... of every channel, or `None` when every row is kept (k = 1). The derived
 /// channels are functions of their row, so they are rebuilt from the kept rows exactly.
-fn decimated(data: &[Vec<f64>], stride: u32) -> Option<Vec<Vec<f64>>> {
+fn decimated(data: &[&[f64]], stride: u32) -> Option<Vec<Vec<f64>>> {
     let stride = usize::try_from(stride).ok().filter(|k| *k > 1)?;
     Some(
         data.iter()

@@ -1,6 +1,8 @@
 //! Closed-loop properties of the simulator on whole scenarios.
 
+use rovlab_sim::experiment::channels::ChannelSet;
 use rovlab_sim::experiment::presets::{self, PICKUP_TIME_S};
+use rovlab_sim::experiment::trace::derive_channels;
 use rovlab_sim::experiment::scenario::{ControllerSpec, EventHandling, Scenario};
 use rovlab_sim::reference::{MinimumSnapSpec, TrajectorySpec, Waypoint};
 use rovlab_sim::{Outcome, Recording, parse_scenario, run, run_recording, run_with};
@@ -288,6 +290,50 @@ fn a_missing_field_is_named_itself_not_its_parent() {
 /// A run that keeps no trace is the same run: every metric but the wall-clock ones (the
 /// `*_seconds*` timings of the run, the controller and the solver) has the traced run's bits, and only the trace's rows are left out: the paper
 /// runs (the sphere picked up mid-run) of PID, MPC and MF-HOSMC, which goes unstable.
+#[test]
+fn a_stored_channels_run_records_the_traced_runs_other_channels_and_rebuilds_its_derived_ones() {
+    for controller in ["pid", "mf_hosmc", "mpc"] {
+        let scenario = paper(controller);
+        let traced = run(&scenario).unwrap();
+        let mut stored =
+            run_recording(&scenario, &mut |_| false, Recording::StoredChannels).unwrap();
+        assert_eq!(stored.outcome, traced.outcome, "{controller}");
+        let set = ChannelSet::for_scenario(&scenario);
+        let derived = set.derived_names();
+        assert!(derived.len() >= 12, "{controller}: {derived:?}");
+        let kept: Vec<&String> = traced
+            .trace
+            .columns
+            .iter()
+            .filter(|name| !derived.contains(name))
+            .collect();
+        assert_eq!(stored.trace.columns.iter().collect::<Vec<_>>(), kept, "{controller}");
+        for name in &stored.trace.columns {
+            assert_eq!(
+                bits(stored.trace.column(name).unwrap()),
+                bits(traced.trace.column(name).unwrap()),
+                "{controller} {name}"
+            );
+        }
+        derive_channels(&scenario, &mut stored.trace).unwrap();
+        assert_eq!(stored.trace.columns, traced.trace.columns, "{controller}");
+        for (name, values) in traced.trace.columns.iter().zip(&traced.trace.data) {
+            assert_eq!(
+                bits(stored.trace.column(name).unwrap()),
+                bits(values),
+                "{controller} {name}"
+            );
+        }
+        for (name, value) in traced.metrics.values.iter().filter(|(n, _)| !n.contains("_seconds")) {
+            assert_eq!(stored.metrics.values[name].to_bits(), value.to_bits(), "{controller} {name}");
+        }
+    }
+}
+
+fn bits(values: &[f64]) -> Vec<u64> {
+    values.iter().map(|v| v.to_bits()).collect()
+}
+
 #[test]
 fn a_metrics_only_run_has_the_metrics_of_the_traced_run_and_no_trace_rows() {
     for controller in ["pid", "mf_hosmc", "mpc"] {

@@ -587,6 +587,21 @@ impl ChannelSet {
         self.channels.iter().filter(|c| c.derivation().is_some())
     }
 
+    /// The set without its derived channels: the ones a store keeps.
+    pub fn without_derived(&self) -> Self {
+        let (channels, frame_offsets) = self
+            .channels
+            .iter()
+            .zip(&self.frame_offsets)
+            .filter(|(channel, _)| channel.derivation().is_none())
+            .map(|(channel, offset)| (channel.clone(), *offset))
+            .unzip();
+        Self {
+            channels,
+            frame_offsets,
+        }
+    }
+
     pub fn derived_names(&self) -> Vec<String> {
         self.derived().map(|c| c.name.clone()).collect()
     }

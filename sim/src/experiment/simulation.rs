@@ -97,6 +97,11 @@ pub enum Recording {
     /// Every logged row (every `simulation.trace_decimation`-th step and the last).
     #[default]
     Trace,
+    /// Every logged row of the channels a store keeps: the derived ones ([`ChannelSet::derived`]:
+    /// tracking errors, thrusts) are left out of the trace, for a caller that stores without them
+    /// and rebuilds them on read ([`derive_channels`](crate::experiment::trace::derive_channels),
+    /// to the bit). A fifth fewer values copied per logged step and ~0.7 MB less held per run.
+    StoredChannels,
     /// No trace rows at all (the columns are named, with no rows): for a caller that stores
     /// metrics only, which then neither writes ~40 values per step nor holds ~2 MB per run.
     MetricsOnly,
@@ -281,7 +286,10 @@ impl<'a> Simulation<'a> {
             (p / scenario.simulation.step_s).round().max(1.0) as usize
         });
         let steps = scenario.steps();
-        let channels = ChannelSet::for_scenario(scenario);
+        let channels = match recording {
+            Recording::StoredChannels => ChannelSet::for_scenario(scenario).without_derived(),
+            Recording::Trace | Recording::MetricsOnly => ChannelSet::for_scenario(scenario),
+        };
         Ok(Self {
             scenario,
             current: Vector3::from(environment.current_m_s),
@@ -309,7 +317,9 @@ impl<'a> Simulation<'a> {
             trace: Trace::new(
                 channels.names(),
                 match recording {
-                    Recording::Trace => steps / scenario.simulation.trace_decimation + 2,
+                    Recording::Trace | Recording::StoredChannels => {
+                        steps / scenario.simulation.trace_decimation + 2
+                    }
                     Recording::MetricsOnly => 0,
                 },
             ),
