@@ -9,6 +9,8 @@
 //! of the whole process, the clients included, and split by thread: simulation threads, SQLite
 //! connection threads, the async runtime with its blocking pool (where SQLite's trace files are
 //! written and fsynced), the rest), and the bytes stored per run (database, WAL and trace files).
+//! Before and after each retention, the server idle, it takes the machine's speed: the CPU time of
+//! one paper-PID simulation alone (see [`simulation_cpu_ms`]).
 //!
 //! The clients poll `rovlab_runs{status="done"}` on `/metrics` every [`POLL`] once all runs are
 //! submitted (a running total the store keeps, not a count over the runs).
@@ -153,6 +155,9 @@ async fn bench() {
         std::env::var("ROVLAB_BENCH_ONLY").map_or(true, |only| name.starts_with(&only))
     }) {
         let body = json!({"preset": "paper", "controller": "pid", "trace": trace});
+        let speed = tokio::task::spawn_blocking(simulation_cpu_ms)
+            .await
+            .unwrap();
         let before = bench.metrics().await;
         let done_before = bench.done().await;
         let cpu_before = thread_cpu();
@@ -183,8 +188,14 @@ async fn bench() {
         let elapsed = started.elapsed();
         let cpu = thread_cpu();
         let after = bench.metrics().await;
+        let speed_after = tokio::task::spawn_blocking(simulation_cpu_ms)
+            .await
+            .unwrap();
         latencies.sort();
         println!("{name}:");
+        println!(
+            "  machine speed: a paper-PID simulation alone {speed:.2} ms of CPU before, {speed_after:.2} after (median of {SPEED_RUNS} each)"
+        );
         println!(
             "  {:.0} runs/s end to end ({runs} runs stored done in {:.2} s; all submitted after {:.2} s)",
             runs / elapsed.as_secs_f64(),
@@ -225,6 +236,40 @@ async fn bench() {
     }
     let _ = stop.send(());
     server.await.unwrap().unwrap();
+}
+
+/// Runs of the speed check before each retention.
+const SPEED_RUNS: usize = 30;
+
+/// The machine's speed just now, the server idle: the CPU time of one paper-PID simulation on
+/// this thread, its trace recorded as a worker records it (not encoded), median of
+/// [`SPEED_RUNS`]. This VM's speed drifts (the same simulation took 4.5 to 9.9 ms of CPU within
+/// minutes on 2026-12-17, with no steal time in `/proc/stat`), so each retention's figures are
+/// printed with the speed they were taken at.
+fn simulation_cpu_ms() -> f64 {
+    let scenario = rovlab_sim::experiment::presets::preset("paper", Some("pid"), None).unwrap();
+    let mut samples: Vec<f64> = (0..SPEED_RUNS)
+        .map(|_| {
+            let started = thread_cpu_seconds();
+            let recording = rovlab_sim::Recording::StoredChannels;
+            let result = rovlab_sim::run_recording(&scenario, &mut |_| false, recording);
+            std::hint::black_box(result.unwrap());
+            thread_cpu_seconds() - started
+        })
+        .collect();
+    samples.sort_by(f64::total_cmp);
+    samples[samples.len() / 2] * 1e3
+}
+
+/// CPU seconds this thread has used.
+fn thread_cpu_seconds() -> f64 {
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `now` is a valid timespec to write; the clock id is a constant Linux knows.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut now) };
+    now.tv_sec as f64 + now.tv_nsec as f64 * 1e-9
 }
 
 /// Seconds of CPU (user + system) per kind of thread of this process so far, by

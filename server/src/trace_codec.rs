@@ -712,7 +712,11 @@ mod paper_run {
                 rovlab_sim::experiment::trace::DERIVED_CHANNELS,
                 "{controller}"
             );
-            assert_eq!(columns, rovlab_sim::experiment::trace::trace_columns(), "{controller}");
+            assert_eq!(
+                columns,
+                rovlab_sim::experiment::trace::trace_columns(),
+                "{controller}"
+            );
             let encoded = encode_trace(&columns, &data, DEFAULT_CHUNK_ROWS, &derived);
             println!(
                 "paper {controller} trace: {} bytes stored of {} ({:.2}x; {} channels stored, {} derived on read)",

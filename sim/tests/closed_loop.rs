@@ -2,8 +2,8 @@
 
 use rovlab_sim::experiment::channels::ChannelSet;
 use rovlab_sim::experiment::presets::{self, PICKUP_TIME_S};
-use rovlab_sim::experiment::trace::derive_channels;
 use rovlab_sim::experiment::scenario::{ControllerSpec, EventHandling, Scenario};
+use rovlab_sim::experiment::trace::derive_channels;
 use rovlab_sim::reference::{MinimumSnapSpec, TrajectorySpec, Waypoint};
 use rovlab_sim::{Outcome, Recording, parse_scenario, run, run_recording, run_with};
 
@@ -307,7 +307,11 @@ fn a_stored_channels_run_records_the_traced_runs_other_channels_and_rebuilds_its
             .iter()
             .filter(|name| !derived.contains(name))
             .collect();
-        assert_eq!(stored.trace.columns.iter().collect::<Vec<_>>(), kept, "{controller}");
+        assert_eq!(
+            stored.trace.columns.iter().collect::<Vec<_>>(),
+            kept,
+            "{controller}"
+        );
         for name in &stored.trace.columns {
             assert_eq!(
                 bits(stored.trace.column(name).unwrap()),
@@ -324,8 +328,17 @@ fn a_stored_channels_run_records_the_traced_runs_other_channels_and_rebuilds_its
                 "{controller} {name}"
             );
         }
-        for (name, value) in traced.metrics.values.iter().filter(|(n, _)| !n.contains("_seconds")) {
-            assert_eq!(stored.metrics.values[name].to_bits(), value.to_bits(), "{controller} {name}");
+        for (name, value) in traced
+            .metrics
+            .values
+            .iter()
+            .filter(|(n, _)| !n.contains("_seconds"))
+        {
+            assert_eq!(
+                stored.metrics.values[name].to_bits(),
+                value.to_bits(),
+                "{controller} {name}"
+            );
         }
     }
 }
