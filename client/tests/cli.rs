@@ -213,6 +213,55 @@ fn a_submitted_preset_run_is_watched_to_the_end_and_shown_with_its_metrics() {
 }
 
 #[test]
+fn submit_runs_a_preset_on_another_vehicle_and_stores_what_trace_says() {
+    let server = spawn_server();
+    let scenario_of = |id: &str| -> serde_json::Value {
+        serde_json::from_str(&succeeded(rovlab(&server, &["show", id, "--scenario"]))).unwrap()
+    };
+    let submit = |extra: &[&str]| {
+        let mut arguments = vec!["submit", "--preset", "paper", "--controller", "pid"];
+        arguments.extend_from_slice(extra);
+        arguments.push("--watch");
+        let output = succeeded(rovlab(&server, &arguments));
+        output.lines().next().expect("the run id").trim().to_owned()
+    };
+    let heavy = submit(&["--vehicle", "bluerov2_heavy", "--trace", "none"]);
+    let kaxan = submit(&["--trace", r#"{"decimate": 10}"#]);
+    // The Heavy's eight thrusters are placed one by one; the Kaxan's four are its printed fits.
+    let thrusters = |id: &str, list: &str| {
+        scenario_of(id)["vehicle"]["thrusters"][list]
+            .as_array()
+            .map(Vec::len)
+    };
+    assert_eq!(thrusters(&heavy, "layout"), Some(8));
+    assert_eq!(thrusters(&kaxan, "thrust_fit"), Some(4));
+
+    let refused = failed_with_one_line(rovlab(&server, &["trace", &heavy]));
+    assert!(refused.contains("metrics only"), "{refused}");
+    let csv = succeeded(rovlab(
+        &server,
+        &["trace", &kaxan, "--channels", "t", "--csv"],
+    ));
+    let times: Vec<f64> = csv
+        .lines()
+        .skip(1)
+        .map(|line| line.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(times.len(), 701, "every 10th of 7001 rows");
+    assert!((times[1] - 0.1).abs() < 1e-9, "{:?}", &times[..2]);
+
+    for (arguments, field) in [
+        (["--vehicle", "nautilus"], "vehicle"),
+        (["--trace", r#"{"decimate": 0}"#], "trace_json"),
+    ] {
+        let mut all = vec!["submit", "--preset", "paper"];
+        all.extend_from_slice(&arguments);
+        let line = failed_with_one_line(rovlab(&server, &all));
+        assert!(line.contains(field), "{line}");
+    }
+}
+
+#[test]
 fn a_scenario_shown_and_resubmitted_from_a_file_reruns_the_same_scenario() {
     let server = spawn_server();
     let first = finished_pid_run(&server);

@@ -126,6 +126,12 @@ pub async fn submit(client: &Client, arguments: SubmitArgs) -> anyhow::Result<Ex
         preset: arguments.preset.unwrap_or_default(),
         controller: arguments.controller.unwrap_or_default(),
         variant: arguments.variant.unwrap_or_default(),
+        vehicle: arguments.vehicle.unwrap_or_default(),
+        trace_json: arguments
+            .trace
+            .as_deref()
+            .map(trace_json)
+            .unwrap_or_default(),
         ..pb::SubmitRunRequest::default()
     };
     if let Some(path) = &arguments.scenario {
@@ -156,6 +162,15 @@ pub async fn submit(client: &Client, arguments: SubmitArgs) -> anyhow::Result<Ex
         pb::RunStatus::Done => ExitCode::SUCCESS,
         _ => ExitCode::FAILURE,
     })
+}
+
+/// `--trace` as the request's JSON: the words "full" and "none" as JSON strings, anything else
+/// as the JSON it is (the server names what is wrong with it).
+fn trace_json(trace: &str) -> String {
+    match trace {
+        "full" | "none" => format!("\"{trace}\""),
+        json => json.to_owned(),
+    }
 }
 
 pub async fn paper(client: &Client, arguments: PaperArgs) -> anyhow::Result<ExitCode> {

@@ -83,6 +83,13 @@ pub struct SubmitArgs {
     /// With --preset: "text" (the paper's text) or "authors" (the authors' implementation).
     #[arg(long, requires = "preset")]
     pub variant: Option<String>,
+    /// With --preset: the vehicle, "kaxan" (the paper's, the default) or "bluerov2_heavy".
+    #[arg(long, requires = "preset")]
+    pub vehicle: Option<String>,
+    /// What is stored of the trace: "full" (the default), "none" (metrics only) or every k-th
+    /// row as JSON, '{"decimate": 10}'.
+    #[arg(long, value_name = "full|none|JSON")]
+    pub trace: Option<String>,
     /// A JSON merge patch (RFC 7396) applied to the scenario, inline or as @FILE.
     #[arg(long, value_name = "JSON|@FILE")]
     pub overrides: Option<String>,
