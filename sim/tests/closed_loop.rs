@@ -287,9 +287,9 @@ fn a_missing_field_is_named_itself_not_its_parent() {
     );
 }
 
-/// A run that keeps no trace is the same run: every metric but the wall-clock ones (the
-/// `*_seconds*` timings of the run, the controller and the solver) has the traced run's bits, and only the trace's rows are left out: the paper
-/// runs (the sphere picked up mid-run) of PID, MPC and MF-HOSMC, which goes unstable.
+/// A run that records only the channels a store keeps is the same run: its columns are the traced
+/// run's without the derived ones, bit for bit, `derive_channels` rebuilds those, and the metrics
+/// but the wall-clock ones are the same bits (the paper runs, as below).
 #[test]
 fn a_stored_channels_run_records_the_traced_runs_other_channels_and_rebuilds_its_derived_ones() {
     for controller in ["pid", "mf_hosmc", "mpc"] {
@@ -347,6 +347,9 @@ fn bits(values: &[f64]) -> Vec<u64> {
     values.iter().map(|v| v.to_bits()).collect()
 }
 
+/// A run that keeps no trace is the same run: every metric but the wall-clock ones (the
+/// `*_seconds*` timings of the run, the controller and the solver) has the traced run's bits, and only the trace's rows are left out: the paper
+/// runs (the sphere picked up mid-run) of PID, MPC and MF-HOSMC, which goes unstable.
 #[test]
 fn a_metrics_only_run_has_the_metrics_of_the_traced_run_and_no_trace_rows() {
     for controller in ["pid", "mf_hosmc", "mpc"] {

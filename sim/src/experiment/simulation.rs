@@ -100,7 +100,7 @@ pub enum Recording {
     /// Every logged row of the channels a store keeps: the derived ones ([`ChannelSet::derived`]:
     /// tracking errors, thrusts) are left out of the trace, for a caller that stores without them
     /// and rebuilds them on read ([`derive_channels`](crate::experiment::trace::derive_channels),
-    /// to the bit). A fifth fewer values copied per logged step and ~0.7 MB less held per run.
+    /// to the bit). 12 of the paper vehicle's 42 values fewer per logged step, ~0.67 MB less held per run.
     StoredChannels,
     /// No trace rows at all (the columns are named, with no rows): for a caller that stores
     /// metrics only, which then neither writes ~40 values per step nor holds ~2 MB per run.
