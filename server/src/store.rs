@@ -318,10 +318,14 @@ impl SqliteStore {
                 maintenance::JOURNAL_SIZE_LIMIT_BYTES.to_string(),
             );
         // See `maintenance`: the writer never checkpoints on commit, and freed pages are
-        // returned incrementally.
+        // returned incrementally. No pool pings a connection it hands out
+        // (`test_before_acquire`, on by default): a ping is a round trip to the connection's own
+        // thread before every statement on the pool, and finds nothing a statement would not (an
+        // in-process connection has no peer to lose; a crashed thread fails the statement).
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
             .min_connections(1)
+            .test_before_acquire(false)
             .acquire_timeout(Duration::from_secs(30))
             .connect_with(
                 options
@@ -336,6 +340,7 @@ impl SqliteStore {
             .map_err(|error| sqlx::Error::Migrate(Box::new(error)))?;
         let reader = SqlitePoolOptions::new()
             .max_connections(read_connections.max(1))
+            .test_before_acquire(false)
             .acquire_timeout(Duration::from_secs(30))
             // A page cache of 16 MiB per reader: a 10 000-run table or metric column reads its
             // rows' pages from memory rather than through a read(2) each.
@@ -348,6 +353,7 @@ impl SqliteStore {
             .await?;
         let checkpointer = SqlitePoolOptions::new()
             .max_connections(1)
+            .test_before_acquire(false)
             .acquire_timeout(Duration::from_secs(30))
             .connect_with(options.clone().pragma("wal_autocheckpoint", "0"))
             .await?;
