@@ -144,6 +144,107 @@ async fn a_stale_claim_can_neither_renew_nor_store_results() {
     store.close().await;
 }
 
+/// A group commit ([`queue::finish_many`]) tells its runs apart by claim: the stale and the
+/// current claim of one run in the same group, with another run's result.
+#[tokio::test]
+async fn a_group_stores_the_current_claims_of_its_runs_and_not_a_stale_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(&test_database(dir.path(), "g.db").await, 2)
+        .await
+        .unwrap();
+    store
+        .insert_runs(None, &[new_run("run_a"), new_run("run_b")], 10)
+        .await
+        .unwrap();
+    let lease = Duration::from_millis(50);
+    let stale = queue::claim(&store, lease).await.unwrap().expect("a claim");
+    tokio::time::sleep(Duration::from_millis(80)).await;
+    assert_eq!(
+        queue::reap_expired(&store, 3).await.unwrap().requeued.len(),
+        1
+    );
+    let long = Duration::from_secs(30);
+    let current = queue::claim(&store, long)
+        .await
+        .unwrap()
+        .expect("claimed again");
+    let other = queue::claim(&store, long)
+        .await
+        .unwrap()
+        .expect("the other run");
+    assert_eq!(current.run_id, stale.run_id);
+    let result = finished();
+    let stored = queue::finish_many(
+        &store,
+        &[(&stale, &result), (&current, &result), (&other, &result)],
+    )
+    .await
+    .unwrap();
+    assert_eq!(stored, [false, true, true]);
+    for run in ["run_a", "run_b"] {
+        assert_eq!(store.metrics(run).await.unwrap().len(), 1, "{run}: once");
+        assert_eq!(
+            store.get_run(run).await.unwrap().unwrap().status,
+            RunStatus::Done
+        );
+    }
+    store.close().await;
+}
+
+/// A group the store refuses (here a result with the same metric twice) stores none of its runs,
+/// and leaves the writer as it was: the same runs then store, and their rows are committed (a
+/// reader connection sees them).
+#[tokio::test]
+async fn a_group_the_store_refuses_stores_none_of_its_runs_and_the_writer_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(&test_database(dir.path(), "r.db").await, 2)
+        .await
+        .unwrap();
+    store
+        .insert_runs(None, &[new_run("run_a"), new_run("run_b")], 10)
+        .await
+        .unwrap();
+    let lease = Duration::from_secs(30);
+    let first = queue::claim(&store, lease).await.unwrap().expect("a claim");
+    let second = queue::claim(&store, lease).await.unwrap().expect("a claim");
+    let good = finished();
+    let mut bad = finished();
+    bad.metrics.push(bad.metrics[0].clone());
+    assert!(
+        queue::finish_many(&store, &[(&first, &good), (&second, &bad)])
+            .await
+            .is_err()
+    );
+    for claim in [&first, &second] {
+        let run = store.get_run(&claim.run_id).await.unwrap().unwrap();
+        assert_eq!(
+            run.status,
+            RunStatus::Running,
+            "{}: nothing stored",
+            claim.run_id
+        );
+        assert!(store.metrics(&claim.run_id).await.unwrap().is_empty());
+    }
+    let stored = queue::finish_many(&store, &[(&first, &good), (&second, &good)])
+        .await
+        .unwrap();
+    assert_eq!(stored, [true, true]);
+    for claim in [&first, &second] {
+        let run = store.get_run(&claim.run_id).await.unwrap().unwrap();
+        assert_eq!(run.status, RunStatus::Done, "{}", claim.run_id);
+        assert_eq!(store.metrics(&claim.run_id).await.unwrap().len(), 1);
+    }
+    store
+        .insert_runs(None, &[new_run("run_c")], 10)
+        .await
+        .unwrap();
+    assert!(
+        store.get_run("run_c").await.unwrap().is_some(),
+        "a later write commits"
+    );
+    store.close().await;
+}
+
 #[tokio::test]
 async fn a_run_whose_workers_keep_dying_fails_after_the_attempt_limit() {
     let dir = tempfile::tempdir().unwrap();
