@@ -299,15 +299,12 @@ pub async fn finish_many(store: &Store, results: &[(&Claim, &FinishedRun)]) -> D
             ensure_trace_file(store.trace_files(), claim, trace)?;
         }
     }
-    let mut writer = WriterInTransaction {
-        connection: store.writer().acquire().await?,
-        open: true,
-    };
-    let outcome = finish_in_two_trips(&mut writer.connection, results).await;
-    if outcome.is_ok() || writer.rolled_back().await {
-        writer.open = false;
+    let mut tx = store.writer().begin_with("BEGIN IMMEDIATE").await?;
+    let mut stored = Vec::with_capacity(results.len());
+    for (claim, finished) in results {
+        stored.push(write_finished(&mut tx, claim, finished).await?);
     }
-    let stored = outcome?;
+    tx.commit().await?;
     let discarded: Vec<String> = results
         .iter()
         .zip(&stored)
@@ -361,103 +358,47 @@ pub async fn write_trace_file(
     .map_err(|error| sqlx::Error::Io(std::io::Error::other(error)))?
 }
 
-/// The writer's connection while a transaction begun by SQL ([`finish_in_two_trips`]) may be
-/// open. Dropped open (an error not rolled back, a future cancelled between the trips), the
-/// connection is closed, and SQLite rolls back what it left open, rather than handed back to
-/// the pool, where every later statement would run inside that transaction and never commit.
-struct WriterInTransaction {
-    connection: sqlx::pool::PoolConnection<sqlx::Sqlite>,
-    open: bool,
-}
-
-impl WriterInTransaction {
-    /// Rolls back after a failed trip; false when that failed too (the connection is then
-    /// closed on drop).
-    async fn rolled_back(&mut self) -> bool {
-        sqlx::query("ROLLBACK")
-            .execute(&mut *self.connection)
-            .await
-            .is_ok()
-    }
-}
-
-impl Drop for WriterInTransaction {
-    fn drop(&mut self) {
-        if self.open {
-            self.connection.close_on_drop();
-        }
-    }
-}
-
-/// A group's transaction in two trips to the writer connection's thread: `BEGIN IMMEDIATE` with
-/// every claim's `UPDATE`, which returns the index of each claim still current, then the results
-/// of those with `COMMIT`. (Through sqlx's transactions it was `BEGIN`, each run's `UPDATE` and
-/// results, and `COMMIT` a trip each, and sqlx waits on an acknowledgement of `BEGIN` and
-/// `COMMIT` too: six waits of the writer's thread for a lone run, now two.) Per run, true when
-/// stored. An error leaves the transaction open for the caller to roll back.
-async fn finish_in_two_trips(
-    connection: &mut sqlx::SqliteConnection,
-    results: &[(&Claim, &FinishedRun)],
-) -> DbResult<Vec<bool>> {
-    let now = now_ms();
-    let mut updates = sqlx::QueryBuilder::<sqlx::Sqlite>::new("BEGIN IMMEDIATE;\n");
-    for (index, (claim, finished)) in results.iter().enumerate() {
-        push_finish_update(&mut updates, index, claim, finished, now);
-    }
-    let current: Vec<i64> = updates
-        .build_query_scalar()
-        .fetch_all(&mut *connection)
-        .await?;
-    let stored: Vec<bool> = (0..results.len())
-        .map(|index| current.contains(&(index as i64)))
-        .collect();
-    let mut rows = sqlx::QueryBuilder::<sqlx::Sqlite>::new("");
-    for ((claim, finished), _) in results.iter().zip(&stored).filter(|(_, stored)| **stored) {
-        push_result_rows(&mut rows, claim, finished);
-    }
-    rows.push("COMMIT;");
-    rows.build().execute(&mut *connection).await?;
-    Ok(stored)
-}
-
-/// Ends the run of `claim` when the claim still holds it, returning `index` then.
-fn push_finish_update(
-    sql: &mut sqlx::QueryBuilder<sqlx::Sqlite>,
-    index: usize,
+/// Ends one run inside the caller's transaction, when `claim` still holds it.
+async fn write_finished(
+    tx: &mut sqlx::SqliteConnection,
     claim: &Claim,
     finished: &FinishedRun,
-    now: i64,
-) {
-    sql.push("UPDATE runs SET status = ")
-        .push_bind(finished.status.as_str())
-        .push(", outcome = ")
-        .push_bind(finished.outcome.map(RunOutcome::as_str))
-        .push(", outcome_time_s = ")
-        .push_bind(finished.outcome_time_s)
-        .push(", error = ")
-        .push_bind(finished.error.clone())
-        .push(", wall_time_s = ")
-        .push_bind(finished.wall_time_s)
-        .push(", progress = ")
-        .push_bind(finished.progress)
-        .push(", finished_ms = ")
-        .push_bind(now)
-        .push(", claim_token = NULL, lease_expires_ms = NULL WHERE id = ")
-        .push_bind(claim.run_id.clone())
-        .push(" AND claim_token = ")
-        .push_bind(claim.token.clone())
-        .push(format_args!(" AND status = 'running' RETURNING {index};\n"));
+) -> DbResult<bool> {
+    let updated = sqlx::query(
+        "UPDATE runs SET status = ?, outcome = ?, outcome_time_s = ?, error = ?, wall_time_s = ?, progress = ?, \
+         finished_ms = ?, claim_token = NULL, lease_expires_ms = NULL \
+         WHERE id = ? AND claim_token = ? AND status = 'running'",
+    )
+    .bind(finished.status.as_str())
+    .bind(finished.outcome.map(RunOutcome::as_str))
+    .bind(finished.outcome_time_s)
+    .bind(&finished.error)
+    .bind(finished.wall_time_s)
+    .bind(finished.progress)
+    .bind(now_ms())
+    .bind(&claim.run_id)
+    .bind(&claim.token)
+    .execute(&mut *tx)
+    .await?
+    .rows_affected();
+    if updated != 1 {
+        return Ok(false);
+    }
+    if let Some(mut rows) = result_rows(claim, finished) {
+        rows.build().execute(&mut *tx).await?;
+    }
+    Ok(true)
 }
 
-/// The statements that store a run's metrics, trace and series, appended to a script (a trip to
-/// the writer connection's thread for all of them, where a statement each was one trip each).
-/// Multi-row INSERTs: 200 metrics and 100 chunks a statement.
-fn push_result_rows(
-    sql: &mut sqlx::QueryBuilder<sqlx::Sqlite>,
-    claim: &Claim,
-    finished: &FinishedRun,
-) {
+/// The statements that store a run's metrics, trace and series, as one script (one trip to the
+/// writer connection's thread, where a statement each was one trip each); `None` when there is
+/// nothing to store. Multi-row INSERTs: 200 metrics and 100 chunks a statement.
+fn result_rows(claim: &Claim, finished: &FinishedRun) -> Option<sqlx::QueryBuilder<sqlx::Sqlite>> {
     let run_id = claim.run_id.as_str();
+    if finished.metrics.is_empty() && finished.trace.is_none() && finished.series.is_empty() {
+        return None;
+    }
+    let mut sql = sqlx::QueryBuilder::<sqlx::Sqlite>::new("");
     for batch in finished.metrics.chunks(200) {
         sql.push("INSERT INTO metrics (run_id, units, name, value) ");
         sql.push_values(batch, |mut row, metric| {
@@ -470,7 +411,7 @@ fn push_result_rows(
     }
     if let Some(trace) = &finished.trace {
         push_trace(
-            sql,
+            &mut sql,
             run_id,
             trace,
             trace_codec::ENCODING,
@@ -489,6 +430,7 @@ fn push_result_rows(
         });
         sql.push(";\n");
     }
+    Some(sql)
 }
 
 /// Hands a claimed run back to the queue (graceful shutdown): the attempt is not counted, and a
