@@ -580,7 +580,14 @@ async fn a_full_queue_answers_429_with_retry_after() {
     .await;
     app.submit(&paper_pid()).await;
     app.submit(&paper_pid()).await;
-    let response = app.post_json("/v1/runs", &paper_pid()).await;
+    let mut response = app.post_json("/v1/runs", &paper_pid()).await;
+    if response.status() == 202 {
+        // The worker took one of the two ahead while the blocker runs (a claim made once per run,
+        // whenever its query lands): that run is no longer queued, so one more fits, and no more.
+        let running = app.get_json("/v1/runs?status=running&page_size=10").await;
+        assert_eq!(running["items"].as_array().unwrap().len(), 2, "{running}");
+        response = app.post_json("/v1/runs", &paper_pid()).await;
+    }
     assert_eq!(response.status(), 429);
     assert!(
         response.headers()["retry-after"]
