@@ -238,7 +238,7 @@ async fn bench() {
     server.await.unwrap().unwrap();
 }
 
-/// Runs of the speed check before each retention.
+/// Simulations in each speed check (one before and one after each retention).
 const SPEED_RUNS: usize = 30;
 
 /// The machine's speed just now, the server idle: the CPU time of one paper-PID simulation on
