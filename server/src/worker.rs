@@ -615,10 +615,11 @@ pub(crate) fn stored_columns<'t>(
     let (columns, data) = set
         .names()
         .into_iter()
-        .filter_map(|name| match trace.column(&name) {
-            _ if derived.contains(&name) => Some((name, &[][..])),
-            Some(values) => Some((name, values)),
-            None => None,
+        .filter_map(|name| {
+            if derived.contains(&name) {
+                return Some((name, &[][..]));
+            }
+            trace.column(&name).map(|values| (name, values))
         })
         .unzip();
     (columns, data, derived)
