@@ -247,8 +247,8 @@ fn write_synced(path: &Path, trace: &EncodedTrace) -> io::Result<()> {
 
 /// Every byte of `slices`, in order, in as few `writev` calls as the kernel takes (std's
 /// `write_all_vectored` is unstable). One call for a whole trace, not one `write` per chunk: each
-/// `write` to an ext4 file also updates its inode's times and size, ~30 times per trace (~0.1 ms of
-/// system time per file on this machine, see the README's throughput notes). std passes at most
+/// `write` to an ext4 file also updates its inode's times and size, ~30 times per trace (the
+/// runtime's CPU per full run ~0.1 ms lower in the throughput bench; README). std passes at most
 /// `IOV_MAX` slices a call; the loop writes the rest.
 fn write_all_vectored(file: &mut File, mut slices: &mut [IoSlice<'_>]) -> io::Result<()> {
     IoSlice::advance_slices(&mut slices, 0);
