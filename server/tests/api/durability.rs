@@ -72,11 +72,9 @@ pub(crate) fn new_run(id: &str) -> NewRun {
     }
 }
 
-/// A fresh store in `dir` (database `name`) holding the queued runs `ids`.
-async fn store_with_queued(dir: &std::path::Path, name: &str, ids: &[&str]) -> Store {
-    let store = Store::open(&test_database(dir, name).await, 2)
-        .await
-        .unwrap();
+/// A fresh store on `database` holding the queued runs `ids`.
+pub(crate) async fn queued_store(database: &std::path::Path, ids: &[&str]) -> Store {
+    let store = Store::open(database, 2).await.unwrap();
     let runs: Vec<NewRun> = ids.iter().map(|id| new_run(id)).collect();
     store.insert_runs(None, &runs, 10).await.unwrap();
     store
@@ -104,7 +102,7 @@ pub(crate) fn finished() -> FinishedRun {
 #[tokio::test]
 async fn a_stale_claim_can_neither_renew_nor_store_results() {
     let dir = tempfile::tempdir().unwrap();
-    let store = store_with_queued(dir.path(), "q.db", &["run_a"]).await;
+    let store = queued_store(&test_database(dir.path(), "q.db").await, &["run_a"]).await;
 
     let lease = Duration::from_millis(50);
     let first = queue::claim(&store, lease).await.unwrap().expect("a claim");
@@ -153,7 +151,11 @@ async fn a_stale_claim_can_neither_renew_nor_store_results() {
 #[tokio::test]
 async fn a_group_stores_the_current_claims_of_its_runs_and_not_a_stale_one() {
     let dir = tempfile::tempdir().unwrap();
-    let store = store_with_queued(dir.path(), "g.db", &["run_a", "run_b"]).await;
+    let store = queued_store(
+        &test_database(dir.path(), "g.db").await,
+        &["run_a", "run_b"],
+    )
+    .await;
     let lease = Duration::from_millis(50);
     let stale = queue::claim(&store, lease).await.unwrap().expect("a claim");
     tokio::time::sleep(Duration::from_millis(80)).await;
@@ -195,7 +197,11 @@ async fn a_group_stores_the_current_claims_of_its_runs_and_not_a_stale_one() {
 #[tokio::test]
 async fn a_group_the_store_refuses_stores_none_of_its_runs_and_the_writer_goes_on() {
     let dir = tempfile::tempdir().unwrap();
-    let store = store_with_queued(dir.path(), "r.db", &["run_a", "run_b"]).await;
+    let store = queued_store(
+        &test_database(dir.path(), "r.db").await,
+        &["run_a", "run_b"],
+    )
+    .await;
     let lease = Duration::from_secs(30);
     let first = queue::claim(&store, lease).await.unwrap().expect("a claim");
     let second = queue::claim(&store, lease).await.unwrap().expect("a claim");
@@ -240,7 +246,7 @@ async fn a_group_the_store_refuses_stores_none_of_its_runs_and_the_writer_goes_o
 #[tokio::test]
 async fn a_run_whose_workers_keep_dying_fails_after_the_attempt_limit() {
     let dir = tempfile::tempdir().unwrap();
-    let store = store_with_queued(dir.path(), "q.db", &["run_b"]).await;
+    let store = queued_store(&test_database(dir.path(), "q.db").await, &["run_b"]).await;
     let lease = Duration::from_millis(20);
     for attempt in 1..=2 {
         let claim = queue::claim(&store, lease).await.unwrap().expect("a claim");

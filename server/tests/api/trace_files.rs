@@ -10,7 +10,7 @@ use rovlab_server::queue::{self, FinishedRun};
 use rovlab_server::store::{Store, default_trace_dir, directory_bytes, file_name};
 use rovlab_server::trace_codec::{EncodedTrace, encode_trace};
 
-use crate::durability::{finished, new_run};
+use crate::durability::{finished, new_run, queued_store};
 use crate::helpers::{TestApp, paper_pid, spawn_app_in, spawn_app_with, sqlite_only};
 
 /// A small trace of two channels whose values depend on `seed`, in chunks of 4 rows.
@@ -43,17 +43,6 @@ fn bytes_of(trace: &EncodedTrace) -> Vec<Vec<u8>> {
     trace.chunks.iter().map(|c| c.data.clone()).collect()
 }
 
-/// A fresh store in `dir` with one queued run `run_id`; the store and its database's path.
-async fn store_with_queued_run(dir: &Path, run_id: &str) -> (Store, PathBuf) {
-    let database = dir.join("q.db");
-    let store = Store::open(&database, 2).await.unwrap();
-    store
-        .insert_runs(None, &[new_run(run_id)], 10)
-        .await
-        .unwrap();
-    (store, database)
-}
-
 async fn count(store: &Store, sql: &str) -> i64 {
     let Store::Sqlite(_) = store else {
         unreachable!("SQLite only")
@@ -76,7 +65,8 @@ async fn a_stale_attempt_neither_overwrites_the_stored_trace_file_nor_leaves_its
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let (store, database) = store_with_queued_run(dir.path(), "run_a").await;
+    let database = dir.path().join("q.db");
+    let store = queued_store(&database, &["run_a"]).await;
     let lease = Duration::from_millis(50);
     let stale = queue::claim(&store, lease).await.unwrap().expect("a claim");
     tokio::time::sleep(Duration::from_millis(80)).await;
@@ -135,7 +125,8 @@ async fn the_reaper_removes_the_file_of_an_attempt_whose_lease_it_ends() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let (store, database) = store_with_queued_run(dir.path(), "run_r").await;
+    let database = dir.path().join("q.db");
+    let store = queued_store(&database, &["run_r"]).await;
     // A worker that wrote its trace file and died before its transaction.
     let claim = queue::claim(&store, Duration::from_millis(50))
         .await
